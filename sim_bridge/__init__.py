@@ -1,0 +1,1 @@
+"""sim_bridge: the Rainbow RB-Y1 in MuJoCo, standing in for the hardware."""

@@ -1,0 +1,62 @@
+"""Shared test fixtures.
+
+ROS 2 safety on these machines: DDS discovery must never leave loopback. Every test process
+gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST here, and every test that starts ROS gets a
+ROS_DOMAIN_ID of its own through `ros_env` (a domain is held with a file lock for the length of
+the test, so two pytest processes, or two developers' test runs, never share one).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import random
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", "77")
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+_DOMAIN_RANGE = range(20, 100)
+_LOCK_DIR = Path(os.environ.get("MOF_DOMAIN_LOCK_DIR", "/tmp/mof-ros-domains"))
+
+
+@pytest.fixture
+def ros_domain_id() -> Iterator[int]:
+    """A ROS_DOMAIN_ID nobody else on this machine is using for the length of the test."""
+    _LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    candidates = list(_DOMAIN_RANGE)
+    random.shuffle(candidates)
+    for domain in candidates:
+        handle = open(_LOCK_DIR / f"{domain}.lock", "w")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        try:
+            yield domain
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            handle.close()
+        return
+    raise RuntimeError("no free ROS_DOMAIN_ID in 20..99")
+
+
+@pytest.fixture
+def ros_env(ros_domain_id: int) -> dict[str, str]:
+    """Environment for a child process that uses ROS 2: loopback discovery, own domain.
+
+    The test process must itself run inside `scripts/env.sh` (the test command does that) so the
+    child inherits the venv, install/setup.bash and LD_LIBRARY_PATH.
+    """
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = str(ros_domain_id)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
