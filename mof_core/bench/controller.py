@@ -1,0 +1,214 @@
+"""`mof bench controller [--json]`: latency of the full 100 Hz whole-body control cycle.
+
+One cycle is `WholeBodyController.step(now)`: guard and input checks, the scheduler's
+interpolation, the 1 Hz low-pass, the admittance, Pinocchio kinematics, the QP assembly and the
+daqp solve, the differential drive and the head. It runs against a kinematic RB-Y1 (the commanded
+velocities integrated exactly, not timed) whose two hands follow moving targets: circles of
+5 cm radius in front of the home pose, sent as 16-step chunks at 5 Hz and replanned every 1.6 s as
+the simulation policy does. The chunk submission (5 Hz, in the subscription callback) and the
+sensor inputs are timed separately. The budget is p99 ≤ 0.5 ms per cycle of wall-clock time.
+
+Wall-clock percentiles include the time the OS gave the CPU to other processes; on a loaded
+shared machine they measure the neighbours. The JSON therefore also reports the cycle's own CPU
+time (CLOCK_THREAD_CPUTIME_ID) and the load average, and ``--realtime`` runs the loop under
+SCHED_FIFO (as a robot's control process would run; needs the privilege) so that only the code
+is measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+#: p99 budget of one cycle (s), from the issue.
+BUDGET_P99_S = 0.5e-3
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--cycles", type=int, default=10000, help="timed control cycles (>= 10000 for the budget)")
+    parser.add_argument("--warmup", type=int, default=200, help="untimed cycles first")
+    parser.add_argument("--replan-period", type=float, default=1.6, help="seconds between chunks")
+    parser.add_argument("--radius", type=float, default=0.05, help="radius of the hands' circles (m)")
+    parser.add_argument("--period", type=float, default=4.0, help="period of the hands' circles (s)")
+    parser.add_argument("--threads", type=int, default=1, help="BLAS threads (numpy)")
+    parser.add_argument(
+        "--realtime", action="store_true", help="run the loop under SCHED_FIFO priority 10 (as a robot's control process)"
+    )
+
+
+def _stats(samples: np.ndarray) -> dict[str, float]:
+    us = samples * 1e6
+    return {
+        "median_us": round(float(np.median(us)), 1),
+        "mean_us": round(float(us.mean()), 1),
+        "p90_us": round(float(np.percentile(us, 90)), 1),
+        "p99_us": round(float(np.percentile(us, 99)), 1),
+        "p999_us": round(float(np.percentile(us, 99.9)), 1),
+        "max_us": round(float(us.max()), 1),
+    }
+
+
+def run_benchmark(
+    cycles: int = 10000,
+    warmup: int = 200,
+    replan_period: float = 1.6,
+    radius: float = 0.05,
+    period: float = 4.0,
+    progress: bool = True,
+    pause_every: int = 0,
+) -> dict[str, object]:
+    """Run the benchmark; ``pause_every`` > 0 sleeps 1 ms (untimed) after that many cycles, which
+    keeps a SCHED_FIFO loop under the kernel's real-time throttling (95 % of each second)."""
+    import pinocchio as pin
+    from tqdm import tqdm
+
+    from mof_core import robot_model as rm
+    from mof_core.action_space import ActionLayout
+    from mof_core.control.chunk import ActionChunkData
+    from mof_core.control.controller import TRACKING, WholeBodyController
+
+    controller = WholeBodyController()
+    model = controller.model
+    cfg = controller.config
+    dt = cfg.dt
+    names = rm.ACTUATED_JOINTS + rm.WHEEL_JOINTS
+    joints = np.array([rm.HOME_POSITIONS.get(n, 0.0) for n in names])
+    n_act = len(rm.ACTUATED_JOINTS)
+    base = np.eye(4)
+    # Home tool-centre poses in the base frame.
+    data = model.createData()
+    q = pin.neutral(model)
+    for name, value in zip(names, joints):
+        q[model.joints[model.getJointId(name)].idx_q] = value
+    pin.framesForwardKinematics(model, data, q)
+    home = [data.oMf[model.getFrameId(f"{side}_ee")].homogeneous.copy() for side in ("left", "right")]
+    layout = ActionLayout.bimanual()
+    horizon, action_dt = 16, 0.2
+
+    def circle(t: float, side: int) -> np.ndarray:
+        phase = 2.0 * np.pi * t / period + side * np.pi
+        return home[side][:3, 3] + radius * np.array([0.0, np.cos(phase) - np.cos(side * np.pi), np.sin(phase)])
+
+    def chunk_at(stamp: float) -> ActionChunkData:
+        actions = np.zeros((horizon, layout.dim))
+        for i in range(horizon):
+            for k, side in enumerate(("left", "right")):
+                arm = layout.arm(side)
+                actions[i, arm.position] = circle(stamp + i * action_dt, k)
+                actions[i, arm.rot_col1] = home[k][:3, 0]
+                actions[i, arm.rot_col2] = home[k][:3, 1]
+                actions[i, arm.gripper.start] = 0.5
+        return ActionChunkData(stamp, action_dt, horizon, layout.dim, layout.channel_names, actions.astype(np.float32).ravel())
+
+    drive = controller.ik.drive
+    zeros = np.zeros(3)
+    total = warmup + cycles
+    cycle_s = np.zeros(total)
+    cycle_cpu_s = np.zeros(total)
+    qp_s = np.zeros(total)
+    input_s = np.zeros(total)
+    submit_s: list[float] = []
+    modes: dict[str, int] = {}
+    errors = np.zeros(total)
+    next_chunk = 0.0
+    t = 0.0
+    gc.collect()
+    bar = tqdm(range(total), desc="controller cycles", disable=not progress, mininterval=1.0)
+    for n in bar:
+        t += dt
+        t0 = time.perf_counter()
+        controller.set_joint_state(t, names, joints)
+        controller.set_odom(t, base)
+        controller.set_wrench("left", t, zeros, zeros)
+        controller.set_wrench("right", t, zeros, zeros)
+        t1 = time.perf_counter()
+        if t >= next_chunk:
+            reason = controller.submit_chunk(chunk_at(t), t)
+            submit_s.append(time.perf_counter() - t1)
+            if reason:
+                raise RuntimeError(f"benchmark chunk refused: {reason}")
+            next_chunk = t + replan_period
+        c2 = time.thread_time_ns()
+        t2 = time.perf_counter()
+        out = controller.step(t)
+        t3 = time.perf_counter()
+        cycle_cpu_s[n] = (time.thread_time_ns() - c2) * 1e-9
+        cycle_s[n] = t3 - t2
+        input_s[n] = t1 - t0
+        qp_s[n] = out.status.qp_solve_time
+        modes[out.status.mode] = modes.get(out.status.mode, 0) + 1
+        errors[n] = max(out.status.left_position_error, out.status.right_position_error)
+        # Kinematic robot: integrate joints and the differential-drive base (not timed).
+        velocity = out.velocity
+        joints[:n_act] += dt * velocity[:n_act]
+        joints[n_act:] += dt * velocity[n_act:]
+        v, w = drive.base_velocity(float(velocity[n_act]), float(velocity[n_act + 1]))
+        base = base @ pin.exp6(pin.Motion(drive.twist_matrix @ np.array([v, w]) * dt)).homogeneous
+        if pause_every and n % pause_every == pause_every - 1:
+            time.sleep(0.001)
+    timed = slice(warmup, total)
+    cycle = _stats(cycle_s[timed])
+    result: dict[str, object] = {
+        "benchmark": "controller",
+        "cycles": cycles,
+        "warmup": warmup,
+        "rate_hz": cfg.rate_hz,
+        "cycle": cycle,
+        "cycle_cpu_time": _stats(cycle_cpu_s[timed]),
+        "qp_solve": _stats(qp_s[timed]),
+        "inputs": _stats(input_s[timed]),
+        "submit_chunk": _stats(np.array(submit_s)) | {"count": len(submit_s)},
+        "budget_p99_us": BUDGET_P99_S * 1e6,
+        "meets_budget": bool(cycle["p99_us"] <= BUDGET_P99_S * 1e6),
+        "modes": modes,
+        "tracking_fraction": modes.get(TRACKING, 0) / total,
+        "max_position_error_mm": round(float(errors[timed].max() * 1e3), 3),
+        "hand_circle": {"radius_m": radius, "period_s": period},
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+    }
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.cycles < 1 or args.warmup < 0:
+        raise SystemExit("mof bench controller: --cycles must be >= 1 and --warmup >= 0")
+    # The matrices are tiny: BLAS threads only add overhead (set before numpy loads its BLAS).
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(args.threads))
+    realtime = False
+    if args.realtime:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+            realtime = True
+        except (AttributeError, PermissionError, OSError) as exc:
+            raise SystemExit(f"mof bench controller: --realtime needs SCHED_FIFO privileges ({exc})") from exc
+    try:
+        result = run_benchmark(
+            args.cycles, args.warmup, args.replan_period, args.radius, args.period, not args.json,
+            pause_every=20 if realtime else 0,
+        )  # fmt: skip
+    finally:
+        if realtime:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    result["realtime"] = realtime
+    if args.json:
+        print(json.dumps(result))
+    else:
+        c = result["cycle"]
+        print(
+            f"controller cycle over {args.cycles} cycles: median {c['median_us']} µs, p99 {c['p99_us']} µs, "  # type: ignore[index]
+            f"max {c['max_us']} µs (budget p99 ≤ {BUDGET_P99_S * 1e6:.0f} µs: "  # type: ignore[index]
+            f"{'met' if result['meets_budget'] else 'MISSED'})"
+        )
+    return 0

@@ -1,0 +1,394 @@
+"""Typed configuration of the whole-body controller, loaded from YAML and saved as JSON.
+
+Every number of the controller is a field here and a parameter in ``config/controller.yaml``
+(the defaults below are the paper's values, App. D.3, so the YAML and the code cannot silently
+disagree: a test checks that the YAML names every field and reproduces these defaults).
+
+The YAML is a ROS 2 parameters file::
+
+    controller_node:
+      ros__parameters:
+        rate_hz: 100.0
+        ik:
+          position_weight: 10000.0
+          ...
+
+Nested sections become dotted ROS parameter names (``ik.position_weight``); `to_flat` /
+`from_flat` convert between the dataclasses and that flat form, which is how the node declares
+and reads its parameters. Each section validates itself in ``__post_init__`` and raises
+``ValueError`` naming the offending field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from mof_core import robot_model
+
+#: The node name whose ``ros__parameters`` the YAML file holds.
+NODE_NAME = "controller_node"
+
+
+def _finite(name: str, value: float) -> None:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+
+
+def _positive(name: str, value: float) -> None:
+    _finite(name, value)
+    if value <= 0.0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def _non_negative(name: str, value: float) -> None:
+    _finite(name, value)
+    if value < 0.0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+
+
+def _vector(name: str, value: Any, n: int, check: Any = _finite) -> tuple[float, ...]:
+    try:
+        items = tuple(float(v) for v in value)
+    except TypeError as exc:
+        raise ValueError(f"{name} must be a list of {n} numbers, got {value!r}") from exc
+    if len(items) != n:
+        raise ValueError(f"{name} must have {n} entries, got {len(items)}")
+    for i, v in enumerate(items):
+        check(f"{name}[{i}]", v)
+    return items
+
+
+@dataclass(frozen=True)
+class SchedulerConfig:
+    """Chunk scheduling (issue item 1).
+
+    A chunk is stale when ``now - stamp > chunk_timeout_s`` (on arrival it is then rejected;
+    while executing, the controller holds once its newest chunk is that old). A chunk stamped
+    more than ``future_tolerance_s`` ahead of ``now`` is rejected (a clock mismatch).
+    """
+
+    chunk_timeout_s: float = 5.0
+    future_tolerance_s: float = 0.5
+    max_action_dt_s: float = 1.0
+    max_horizon: int = 1024
+    #: Gripper commands within [−tol, 1 + tol] are clipped to [0, 1]; further out, refused.
+    gripper_tolerance: float = 0.25
+    #: A target (or look-at point) further than this from the base origin is refused (m):
+    #: no reachable target is, garbage (an unnormalized prediction) is.
+    max_target_distance_m: float = 3.0
+
+    def __post_init__(self) -> None:
+        _positive("scheduler.chunk_timeout_s", self.chunk_timeout_s)
+        _non_negative("scheduler.gripper_tolerance", self.gripper_tolerance)
+        _positive("scheduler.max_target_distance_m", self.max_target_distance_m)
+        _non_negative("scheduler.future_tolerance_s", self.future_tolerance_s)
+        _positive("scheduler.max_action_dt_s", self.max_action_dt_s)
+        if not isinstance(self.max_horizon, int) or self.max_horizon < 2:
+            raise ValueError(f"scheduler.max_horizon must be an integer >= 2, got {self.max_horizon!r}")
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """When sensor input is trusted: ages, odometry history, joint-limit tolerance."""
+
+    joint_state_timeout_s: float = 0.1
+    odom_timeout_s: float = 0.1
+    wrench_timeout_s: float = 0.1
+    #: Without fresh wrench readings neither the guard nor the admittance can work: hold.
+    require_wrench: bool = True
+    #: Length of the /odom history used to anchor a chunk at its stamp.
+    odom_history_s: float = 10.0
+    #: A chunk stamp may lie this far outside the odometry history (nearest pose is used).
+    odom_lookup_tolerance_s: float = 0.05
+    #: A joint measured further than this outside its limits is not trusted (hold).
+    joint_limit_tolerance_rad: float = 0.05
+
+    def __post_init__(self) -> None:
+        _positive("inputs.joint_state_timeout_s", self.joint_state_timeout_s)
+        _positive("inputs.odom_timeout_s", self.odom_timeout_s)
+        _positive("inputs.wrench_timeout_s", self.wrench_timeout_s)
+        if not isinstance(self.require_wrench, bool):
+            raise ValueError(f"inputs.require_wrench must be a bool, got {self.require_wrench!r}")
+        _positive("inputs.odom_history_s", self.odom_history_s)
+        _non_negative("inputs.odom_lookup_tolerance_s", self.odom_lookup_tolerance_s)
+        _non_negative("inputs.joint_limit_tolerance_rad", self.joint_limit_tolerance_rad)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """First-order low-pass on the interpolated targets (issue item 2)."""
+
+    cutoff_hz: float = 1.0
+
+    def __post_init__(self) -> None:
+        _positive("filter.cutoff_hz", self.cutoff_hz)
+
+
+@dataclass(frozen=True)
+class AdmittanceConfig:
+    """Admittance on each wrist (issue item 3), per axis of the tool frame.
+
+    D ẋ + K x = (1 + D k_f) (F - F_d) on the translational axes ("translation_force" mode: the
+    direct force-control term k_f acts on translation only), D_r θ̇ + K_r θ = τ - τ_d on the
+    rotational ones. The offsets are clipped to the ``max_offset_*`` norms.
+    """
+
+    enabled: bool = True
+    mode: str = "translation_force"
+    desired_wrench: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    stiffness_translational: tuple[float, ...] = (300.0, 300.0, 300.0)
+    stiffness_rotational: tuple[float, ...] = (1.0, 1.0, 1.0)
+    damping_translational: tuple[float, ...] = (7.0, 7.0, 7.0)
+    damping_rotational: tuple[float, ...] = (0.2, 0.2, 0.2)
+    force_gain: tuple[float, ...] = (0.0, 0.0, 0.0)
+    max_offset_translation_m: float = 0.1
+    max_offset_rotation_rad: float = 0.5
+    #: First-order low-pass on the wrench the admittance reads (Hz; 0 = raw readings). The guard
+    #: always judges the raw readings.
+    wrench_filter_hz: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"admittance.enabled must be a bool, got {self.enabled!r}")
+        if self.mode != "translation_force":
+            raise ValueError(f"admittance.mode must be 'translation_force', got {self.mode!r}")
+        set_ = object.__setattr__
+        set_(self, "desired_wrench", _vector("admittance.desired_wrench", self.desired_wrench, 6))
+        for name in ("stiffness_translational", "stiffness_rotational", "damping_translational", "damping_rotational"):
+            set_(self, name, _vector(f"admittance.{name}", getattr(self, name), 3, _positive))
+        set_(self, "force_gain", _vector("admittance.force_gain", self.force_gain, 3, _non_negative))
+        _positive("admittance.max_offset_translation_m", self.max_offset_translation_m)
+        _positive("admittance.max_offset_rotation_rad", self.max_offset_rotation_rad)
+        _non_negative("admittance.wrench_filter_hz", self.wrench_filter_hz)
+
+
+_HOME_TORSO = tuple(float(robot_model.HOME_POSITIONS[j]) for j in robot_model.TORSO_JOINTS)
+_HOME_ARMS = tuple(
+    float(robot_model.HOME_POSITIONS[j]) for j in robot_model.RIGHT_ARM_JOINTS + robot_model.LEFT_ARM_JOINTS
+)
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Whole-body differential IK QP (issue item 4), in pin-pink's cost convention.
+
+    A task with cost vector w contributes ½‖W (J Δq − α e)‖², W = diag(w): costs multiply the
+    residual, so their squares weigh the objective (see ``ik_qp``).
+    """
+
+    position_weight: float = 10000.0
+    orientation_weight: float = 10000.0
+    torso_posture_weight: float = 200.0
+    arm_posture_weight: float = 0.0
+    joint_regularization_weight: float = 10.0
+    base_translation_weight: float = 5000.0
+    base_rotation_weight: float = 5000.0
+    damping: float = 1e-6
+    #: Task gains α ∈ (0, 1] (1 = dead-beat: close the error in one cycle). The IK closes its
+    #: loop on the measured joints, through the joint servos' lag: dead-beat gains oscillate on
+    #: the simulated RB-Y1 (position servos kp 4000, kv 400 on 10 kg·m² armatures, ~0.1 s
+    #: lag); 0.15 (15 s⁻¹) with the targets' motion fed forward tracks to a few mm, and the
+    #: heavy torso needs a slow posture pull (see docs/controller.md for the measurements).
+    ee_gain: float = 0.15
+    posture_gain: float = 0.02
+    #: Feed the commanded targets' motion forward (tracks moving targets without lag).
+    feedforward: bool = True
+    #: False: the base is held (v = ω = 0), for fixed-base tasks; only the upper body moves.
+    base_enabled: bool = True
+    torso_nominal: tuple[float, ...] = _HOME_TORSO
+    arm_nominal: tuple[float, ...] = _HOME_ARMS
+    #: |x|, |y| of the torso frame's origin in the base frame (m).
+    torso_base_limit_x_m: float = 0.15
+    torso_base_limit_y_m: float = 0.15
+    torso_frame: str = "link_torso_5"
+    #: Pink's ConfigurationLimit gain: Δq ≤ g (q_max − q).
+    position_limit_gain: float = 0.5
+    #: Multiplies every joint and wheel velocity limit of robot_model (≤ 1).
+    velocity_limit_scale: float = 1.0
+    qp_iteration_limit: int = 1000
+    qp_primal_tolerance: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for name in (
+            "position_weight",
+            "orientation_weight",
+            "torso_posture_weight",
+            "arm_posture_weight",
+            "joint_regularization_weight",
+            "base_translation_weight",
+            "base_rotation_weight",
+        ):
+            _non_negative(f"ik.{name}", getattr(self, name))
+        _positive("ik.damping", self.damping)
+        for name in ("ee_gain", "posture_gain", "position_limit_gain", "velocity_limit_scale"):
+            value = getattr(self, name)
+            _positive(f"ik.{name}", value)
+            if value > 1.0:
+                raise ValueError(f"ik.{name} must be in (0, 1], got {value!r}")
+        if not isinstance(self.feedforward, bool):
+            raise ValueError(f"ik.feedforward must be a bool, got {self.feedforward!r}")
+        if not isinstance(self.base_enabled, bool):
+            raise ValueError(f"ik.base_enabled must be a bool, got {self.base_enabled!r}")
+        object.__setattr__(self, "torso_nominal", _vector("ik.torso_nominal", self.torso_nominal, 6))
+        object.__setattr__(self, "arm_nominal", _vector("ik.arm_nominal", self.arm_nominal, 14))
+        _positive("ik.torso_base_limit_x_m", self.torso_base_limit_x_m)
+        _positive("ik.torso_base_limit_y_m", self.torso_base_limit_y_m)
+        if not isinstance(self.torso_frame, str) or not self.torso_frame:
+            raise ValueError(f"ik.torso_frame must be a frame name, got {self.torso_frame!r}")
+        if not isinstance(self.qp_iteration_limit, int) or self.qp_iteration_limit < 1:
+            raise ValueError(f"ik.qp_iteration_limit must be an integer >= 1, got {self.qp_iteration_limit!r}")
+        _positive("ik.qp_primal_tolerance", self.qp_primal_tolerance)
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """Wrench safety guard (issue item 5)."""
+
+    force_limit_n: float = 120.0
+    torque_limit_nm: float = 12.0
+
+    def __post_init__(self) -> None:
+        _positive("guard.force_limit_n", self.force_limit_n)
+        _positive("guard.torque_limit_nm", self.torque_limit_nm)
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """Pointing the head at the 23-D layout's look-at point (proportional, outside the QP)."""
+
+    look_at_enabled: bool = True
+    gain: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.look_at_enabled, bool):
+            raise ValueError(f"head.look_at_enabled must be a bool, got {self.look_at_enabled!r}")
+        _positive("head.gain", self.gain)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything the whole-body controller needs; see the section classes."""
+
+    rate_hz: float = 100.0
+    #: MJCF of the robot ("" → mof_core.robot_model.resolve_model_path's default order).
+    model_path: str = ""
+    #: Publish /wbc/status every this many cycles (10 → 10 Hz at 100 Hz).
+    status_every_n_cycles: int = 1
+    scheduler: SchedulerConfig = field(default_factory=SchedulerConfig)
+    inputs: InputConfig = field(default_factory=InputConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)
+    ik: IKConfig = field(default_factory=IKConfig)
+    guard: GuardConfig = field(default_factory=GuardConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+
+    def __post_init__(self) -> None:
+        _positive("rate_hz", self.rate_hz)
+        if not isinstance(self.model_path, str):
+            raise ValueError(f"model_path must be a string, got {self.model_path!r}")
+        if not isinstance(self.status_every_n_cycles, int) or self.status_every_n_cycles < 1:
+            raise ValueError(f"status_every_n_cycles must be an integer >= 1, got {self.status_every_n_cycles!r}")
+
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return 1.0 / self.rate_hz
+
+    # -- conversions ---------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Nested plain dict (tuples → lists), the JSON form."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    def save_json(self, path: str | pathlib.Path) -> None:
+        pathlib.Path(path).write_text(self.to_json() + "\n")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ControllerConfig:
+        """Build from a nested dict; unknown keys raise ValueError naming them."""
+        if not isinstance(data, dict):
+            raise ValueError(f"controller config must be a mapping, got {type(data).__name__}")
+        kwargs: dict[str, Any] = {}
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"unknown controller config keys: {unknown}")
+        for name, value in data.items():
+            section_type = _SECTIONS.get(name)
+            if section_type is None:
+                kwargs[name] = value
+                continue
+            if not isinstance(value, dict):
+                raise ValueError(f"controller config section {name!r} must be a mapping, got {value!r}")
+            section_fields = {f.name for f in fields(section_type)}
+            bad = sorted(set(value) - section_fields)
+            if bad:
+                raise ValueError(f"unknown keys in controller config section {name!r}: {bad}")
+            kwargs[name] = section_type(**value)
+        return cls(**kwargs)
+
+    @classmethod
+    def from_json(cls, text: str) -> ControllerConfig:
+        return cls.from_dict(json.loads(text))
+
+    def to_flat(self) -> dict[str, Any]:
+        """Dotted names → values (lists for vectors): the ROS parameter form."""
+        flat: dict[str, Any] = {}
+        for key, value in self.to_dict().items():
+            if isinstance(value, dict):
+                for sub, v in value.items():
+                    flat[f"{key}.{sub}"] = v
+            else:
+                flat[key] = value
+        return flat
+
+    @classmethod
+    def from_flat(cls, flat: dict[str, Any]) -> ControllerConfig:
+        """Inverse of `to_flat`; missing names keep their defaults."""
+        nested: dict[str, Any] = {}
+        for key, value in flat.items():
+            if "." in key:
+                section, sub = key.split(".", 1)
+                nested.setdefault(section, {})[sub] = _unlist(value)
+            else:
+                nested[key] = _unlist(value)
+        return cls.from_dict(nested)
+
+    @classmethod
+    def from_yaml(cls, path: str | pathlib.Path, node_name: str = NODE_NAME) -> ControllerConfig:
+        """Load the ``<node_name>: ros__parameters:`` block of a ROS 2 parameters file."""
+        import yaml
+
+        path = pathlib.Path(path)
+        data = yaml.safe_load(path.read_text())
+        try:
+            params = data[node_name]["ros__parameters"]
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: no '{node_name}: ros__parameters:' block") from exc
+        params = {k: v for k, v in params.items() if k != "use_sim_time"}
+        return cls.from_dict(params)
+
+
+def _unlist(value: Any) -> Any:
+    return tuple(value) if isinstance(value, list) else value
+
+
+_SECTIONS: dict[str, type] = {
+    "scheduler": SchedulerConfig,
+    "inputs": InputConfig,
+    "filter": FilterConfig,
+    "admittance": AdmittanceConfig,
+    "ik": IKConfig,
+    "guard": GuardConfig,
+    "head": HeadConfig,
+}
+
+#: Default location of the node's parameters file in the source tree.
+DEFAULT_YAML = pathlib.Path(__file__).resolve().parents[2] / "config" / "controller.yaml"

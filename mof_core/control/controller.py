@@ -1,0 +1,466 @@
+"""The full 100 Hz whole-body control cycle, ROS-free: `WholeBodyController.step(now)`.
+
+Per cycle (DESIGN.md, "The loop"):
+
+1. wrench guard: a fresh wrist reading over the limits latches it (zero velocity from this cycle,
+   the first to see the reading, on; only `reset_guard` releases it);
+2. input checks: joint states, odometry and wrenches present, finite and not older than their
+   timeouts; no refused chunk since the last accepted one; a chunk not older than the chunk
+   timeout; joints within their limits (plus a tolerance). Anything else holds: zero velocity,
+   mode ``holding`` with the reason;
+3. scheduler: the queued odom-frame targets interpolated at ``now`` (positions linearly,
+   rotations on SO(3));
+4. 1 Hz low-pass on the interpolated targets (restarted at the measured poses whenever tracking
+   (re)starts, so leaving a hold never jumps);
+5. admittance offset from the wrist wrenches;
+6. whole-body differential IK QP (Pinocchio + daqp) → torso/arm rates and the base (v, ω) →
+   wheel rates; the head pans/tilts toward the look-at point when the chunk carries one.
+
+Modes, by precedence: ``latched`` > ``holding`` > ``idle`` (no chunk received yet) > ``tracking``.
+Every non-tracking cycle commands zero velocity with the grippers at their last command; before
+the first chunk there is no gripper command to hold and the output says so (``command_valid``
+false: send nothing).
+
+`step` returns the same `ControlOutput` object every cycle (its arrays are overwritten: copy what
+you keep), so the loop allocates little.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from mof_core import robot_model
+from mof_core.control.admittance import Admittance
+from mof_core.control.chunk import ActionChunkData, ChunkRejected, decode_chunk
+from mof_core.control.config import ControllerConfig
+from mof_core.control.guard import WrenchGuard
+from mof_core.control.head import HeadPointer
+from mof_core.control.ik_qp import N_BASE, QP_JOINTS, IKResult, WholeBodyIK
+from mof_core.control.lowpass import PoseLowPass, VectorLowPass
+from mof_core.control.odom_history import OdomHistory
+from mof_core.control.scheduler import VALUES, TargetQueue
+
+IDLE, TRACKING, HOLDING, LATCHED = "idle", "tracking", "holding", "latched"
+SIDES: tuple[str, str] = ("left", "right")
+#: Joints whose measured positions the controller needs.
+REQUIRED_JOINTS: tuple[str, ...] = robot_model.ACTUATED_JOINTS
+N_COMMAND_VELOCITIES = len(robot_model.ACTUATED_JOINTS) + len(robot_model.WHEEL_JOINTS)
+
+
+@dataclass
+class ControllerStatusData:
+    """Mirror of mof_msgs/ControllerStatus."""
+
+    stamp: float = 0.0
+    mode: str = IDLE
+    reason: str = ""
+    guard_latched: bool = False
+    guard_side: str = ""
+    guard_wrench: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    left_position_error: float = 0.0
+    right_position_error: float = 0.0
+    left_orientation_error: float = 0.0
+    right_orientation_error: float = 0.0
+    qp_solve_time: float = 0.0
+    chunk_age: float = -1.0
+
+
+@dataclass
+class ControlOutput:
+    """A /wbc/joint_command in COMMAND_JOINTS order, and the status of the cycle.
+
+    ``velocity`` (24,): ACTUATED_JOINTS then WHEEL_JOINTS (rad/s); ``position`` (24,): q + v·dt
+    (informational); ``gripper`` (2,): left, right in [0, 1].
+    """
+
+    #: False until the first chunk gave a gripper command (and again after a clock jump back):
+    #: the controller then has no gripper command to hold, and a zero command would open a hand
+    #: a task starts closed on an object, so nothing should be sent (the robot's own command
+    #: timeout keeps it still).
+    command_valid: bool = False
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(N_COMMAND_VELOCITIES))
+    position: np.ndarray = field(default_factory=lambda: np.zeros(N_COMMAND_VELOCITIES))
+    gripper: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    status: ControllerStatusData = field(default_factory=ControllerStatusData)
+    #: Commanded EE targets (after filter and admittance) in odom, (2, 3) and (2, 3, 3).
+    target_positions: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
+    target_rotations: np.ndarray = field(default_factory=lambda: np.tile(np.eye(3), (2, 1, 1)))
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return robot_model.COMMAND_JOINTS
+
+
+class WholeBodyController:
+    """Chunks and sensor readings in, joint velocities and a status out (see module docstring)."""
+
+    def __init__(self, config: ControllerConfig | None = None, model: pin.Model | None = None) -> None:
+        self.config = config = config or ControllerConfig()
+        if model is None:
+            model = robot_model.build_pinocchio_model(config.model_path or None)
+        self.model = model
+        dt = config.dt
+        self.ik = WholeBodyIK(model, config.ik, dt)
+        self.data = self.ik.data
+        self.head = HeadPointer(model, config.head.gain)
+        self.queue = TargetQueue(config.scheduler)
+        self.odom = OdomHistory(config.inputs.odom_history_s, config.inputs.odom_lookup_tolerance_s)
+        self.guard = WrenchGuard(config.guard)
+        self.filters = [PoseLowPass(config.filter.cutoff_hz, dt) for _ in SIDES]
+        self.look_filter = VectorLowPass(config.filter.cutoff_hz, dt, 3)
+        self.admittance = [Admittance(config.admittance, dt) for _ in SIDES]
+        self.wrench_filters = (
+            [VectorLowPass(config.admittance.wrench_filter_hz, dt, 6) for _ in SIDES]
+            if config.admittance.wrench_filter_hz > 0.0
+            else None
+        )
+        # Joint-state bookkeeping.
+        jids = [model.getJointId(n) for n in REQUIRED_JOINTS]
+        self._required_idx_q = np.array([model.joints[j].idx_q for j in jids])
+        self._q_min = model.lowerPositionLimit[self._required_idx_q]
+        self._q_max = model.upperPositionLimit[self._required_idx_q]
+        tol = config.inputs.joint_limit_tolerance_rad
+        self._q_min_tol = self._q_min - tol
+        self._q_max_tol = self._q_max + tol
+        self._wheel_idx_q = np.array([model.joints[model.getJointId(n)].idx_q for n in robot_model.WHEEL_JOINTS])
+        self._names_cache: tuple[str, ...] | None = None
+        self._name_index = np.zeros(len(REQUIRED_JOINTS), dtype=int)
+        self._wheel_index: np.ndarray | None = None
+        self.q = pin.neutral(model)
+        self._joint_positions = np.zeros(len(REQUIRED_JOINTS))
+        self._wheel_positions = np.zeros(len(robot_model.WHEEL_JOINTS))
+        self._joint_stamp = -math.inf
+        self._joint_fault = "no joint states received yet"
+        self._odom_stamp = -math.inf
+        self._odom_fault = "no odometry received yet"
+        self._odom_position = np.zeros(3)
+        self._odom_quat = np.array([0.0, 0.0, 0.0, 1.0])  # x, y, z, w (Pinocchio order)
+        self._wrench = np.zeros((2, 6))
+        self._wrench_stamp = np.full(2, -math.inf)
+        self._wrench_fault = ["no wrench received yet", "no wrench received yet"]
+        self._new_wrench = [False, False]
+        self._chunk_fault = ""
+        self._any_chunk = False
+        self._gripper = np.zeros(2)
+        self._gripper_known = False
+        self._mode = IDLE
+        self._reason = ""
+        self._last_now = -math.inf
+        # Per-cycle buffers.
+        self.output = ControlOutput()
+        # Views into one row the scheduler fills with a single multiply-add.
+        self._values = np.zeros(VALUES)
+        self._positions = self._values[:6].reshape(2, 3)
+        self._grippers = self._values[6:8]
+        self._look = self._values[8:11]
+        self._rotations = np.tile(np.eye(3), (2, 1, 1))
+        # Command index map: QP variables → command order.
+        command = list(robot_model.ACTUATED_JOINTS)
+        self._cmd_qp = np.array([command.index(n) for n in QP_JOINTS])
+        self._cmd_head = np.array([command.index(n) for n in robot_model.HEAD_JOINTS])
+        self._cmd_qp_idx_q = self.ik.idx_q
+        self._head_idx_q = self.head.idx_q
+        self._cmd_actuated_idx_q = self._required_idx_q
+        self.last_ik: IKResult | None = None
+        self._wheel_matrix = self.ik.drive.wheel_matrix
+
+    # ------------------------------------------------------------------------------ inputs
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    def set_joint_state(
+        self, stamp: float, names: Sequence[str], positions: Sequence[float] | np.ndarray
+    ) -> None:
+        """A /joint_states reading (all joints by name); a bad one holds the robot until a good one."""
+        names_t = tuple(names)
+        if names_t != self._names_cache:
+            lookup = {n: i for i, n in enumerate(names_t)}
+            missing = [n for n in REQUIRED_JOINTS if n not in lookup]
+            if missing:
+                self._joint_fault = f"joint states lack {missing}"
+                self._names_cache = None
+                return
+            if len(lookup) != len(names_t):
+                self._joint_fault = "joint states name a joint twice"
+                self._names_cache = None
+                return
+            self._name_index = np.array([lookup[n] for n in REQUIRED_JOINTS])
+            wheels = [lookup.get(n) for n in robot_model.WHEEL_JOINTS]
+            self._wheel_index = None if any(w is None for w in wheels) else np.array(wheels)
+            self._names_cache = names_t
+        pos = np.asarray(positions, dtype=float)
+        if pos.shape != (len(names_t),):
+            self._joint_fault = f"joint states have {pos.size} positions for {len(names_t)} names"
+            return
+        if not math.isfinite(stamp):
+            self._joint_fault = "joint state stamp is not finite"
+            return
+        values = pos[self._name_index]
+        if not np.all(np.isfinite(values)):
+            bad = [REQUIRED_JOINTS[i] for i in np.flatnonzero(~np.isfinite(values))]
+            self._joint_fault = f"joint states not finite for {bad}"
+            return
+        # Checked here, once per reading, rather than in every cycle.
+        if (values < self._q_min_tol).any() or (values > self._q_max_tol).any():
+            outside = (values < self._q_min_tol) | (values > self._q_max_tol)
+            bad = [REQUIRED_JOINTS[i] for i in np.flatnonzero(outside)]
+            tol = self.config.inputs.joint_limit_tolerance_rad
+            self._joint_fault = f"joints outside their limits by more than {tol:g} rad: {bad}"
+            return
+        self._joint_positions[:] = values
+        if self._wheel_index is not None:
+            wheel = pos[self._wheel_index]
+            if np.all(np.isfinite(wheel)):
+                self._wheel_positions[:] = wheel
+        self._joint_stamp = float(stamp)
+        self._joint_fault = ""
+
+    def set_odom(self, stamp: float, pose: np.ndarray) -> None:
+        """An /odom reading: the 4×4 pose of the base in odom. Out-of-order readings are ignored
+        (the newer pose stays; the age check catches a stalled stream)."""
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape != (4, 4) or not math.isfinite(stamp):
+            self._odom_fault = "odometry has the wrong shape or a non-finite stamp"
+            return
+        if not np.all(np.isfinite(pose)):
+            self._odom_fault = "odometry is not finite"
+            return
+        R = pose[:3, :3]
+        if float(np.abs(R.T @ R - np.eye(3)).max()) > 1e-6 or np.linalg.det(R) < 0.0:
+            self._odom_fault = "odometry rotation is not a rotation matrix"
+            return
+        if stamp <= self._odom_stamp:
+            return
+        self.odom.append(float(stamp), pose)
+        self._odom_position[:] = pose[:3, 3]
+        self._odom_quat[:] = pin.Quaternion(R).coeffs()  # x, y, z, w
+        self._odom_stamp = float(stamp)
+        self._odom_fault = ""
+
+    def input_fault(self, source: str, reason: str) -> None:
+        """A message that could not even be read (the node's converter refused it): hold.
+
+        ``source`` is one of ``chunk``, ``joint_states``, ``odom``, ``left_wrench``,
+        ``right_wrench``; the fault clears with the next good message of that source.
+        """
+        if source == "chunk":
+            self._chunk_fault = f"chunk refused: {reason}"
+        elif source == "joint_states":
+            self._joint_fault = f"joint states refused: {reason}"
+        elif source == "odom":
+            self._odom_fault = f"odometry refused: {reason}"
+        elif source in ("left_wrench", "right_wrench"):
+            side = source.split("_")[0]
+            self._wrench_fault[SIDES.index(side)] = f"{side} wrench refused: {reason}"
+        else:
+            raise ValueError(f"unknown input source {source!r}")
+
+    def set_wrench(
+        self, side: str, stamp: float, force: Sequence[float] | np.ndarray, torque: Sequence[float] | np.ndarray
+    ) -> None:
+        """A /{side}_ee/wrench reading: external wrench on the hand, tool frame."""
+        k = SIDES.index(side)
+        f = np.asarray(force, dtype=float)
+        t = np.asarray(torque, dtype=float)
+        if f.shape != (3,) or t.shape != (3,) or not math.isfinite(stamp):
+            self._wrench_fault[k] = f"{side} wrench has the wrong shape or a non-finite stamp"
+            return
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(t))):
+            self._wrench_fault[k] = f"{side} wrench is not finite"
+            return
+        self._wrench[k, :3] = f
+        self._wrench[k, 3:] = t
+        self._wrench_stamp[k] = float(stamp)
+        self._wrench_fault[k] = ""
+        self._new_wrench[k] = True
+
+    def submit_chunk(self, chunk: ActionChunkData, now: float) -> str:
+        """Queue a chunk; returns "" when accepted, else the reason it was refused.
+
+        A refused chunk holds the robot until a valid chunk arrives.
+        """
+        try:
+            decoded = decode_chunk(chunk, self.config.scheduler)
+            self.queue.check_timing(decoded.stamp, decoded.times, now)
+            try:
+                base = self.odom.lookup(decoded.stamp)
+            except LookupError as exc:
+                raise ChunkRejected(f"cannot anchor the chunk in odom: {exc}") from exc
+            R, t = base[:3, :3], base[:3, 3]
+            # ᵒT_target = ᵒT_b(stamp) · ᵇT_target
+            positions = decoded.positions @ R.T + t
+            rotations = R @ decoded.rotations  # broadcast over (step, arm)
+            look = None if decoded.look_at is None else decoded.look_at @ R.T + t
+            anchored = type(decoded)(decoded.stamp, decoded.times, positions, rotations, decoded.grippers, look)
+            self.queue.submit(anchored, now)
+        except ChunkRejected as exc:
+            self._chunk_fault = f"chunk refused: {exc}"
+            return str(exc)
+        self._chunk_fault = ""
+        self._any_chunk = True
+        return ""
+
+    def reset_guard(self) -> None:
+        """/wbc/reset_guard: release the latched wrench guard."""
+        self.guard.reset()
+
+    # ------------------------------------------------------------------------------ cycle
+    def _input_fault(self, now: float) -> str:
+        inputs = self.config.inputs
+        if self._joint_fault:
+            return self._joint_fault
+        age = now - self._joint_stamp
+        if abs(age) > inputs.joint_state_timeout_s:
+            return f"joint states are {age:.3f} s old (inputs.joint_state_timeout_s {inputs.joint_state_timeout_s:g})"
+        if self._odom_fault:
+            return self._odom_fault
+        age = now - self._odom_stamp
+        if abs(age) > inputs.odom_timeout_s:
+            return f"odometry is {age:.3f} s old (inputs.odom_timeout_s {inputs.odom_timeout_s:g})"
+        if inputs.require_wrench:
+            for k in range(2):
+                if self._wrench_fault[k]:
+                    return self._wrench_fault[k]
+                age = now - self._wrench_stamp[k]
+                if abs(age) > inputs.wrench_timeout_s:
+                    return f"{SIDES[k]} wrench is {age:.3f} s old (inputs.wrench_timeout_s {inputs.wrench_timeout_s:g})"
+        return ""
+
+    def _hold(self, now: float, mode: str, reason: str) -> ControlOutput:
+        out = self.output
+        out.velocity[:] = 0.0
+        out.position[: len(REQUIRED_JOINTS)] = self._joint_positions
+        out.position[len(REQUIRED_JOINTS) :] = self._wheel_positions
+        out.gripper[:] = self._gripper
+        out.command_valid = self._gripper_known
+        status = out.status
+        status.mode = mode
+        status.reason = reason
+        status.qp_solve_time = 0.0
+        self._finish_status(now)
+        self._mode = mode
+        self._reason = reason
+        return out
+
+    def fail_safe(self, now: float, reason: str) -> ControlOutput:
+        """The hold command for a cycle that could not run (the caller caught an error)."""
+        return self._hold(now, HOLDING, reason)
+
+    def _finish_status(self, now: float) -> None:
+        status = self.output.status
+        status.stamp = now
+        status.guard_latched = self.guard.latched
+        status.guard_side = self.guard.side
+        status.guard_wrench[:] = self.guard.wrench
+        status.chunk_age = now - self.queue.newest_stamp if self._any_chunk else -1.0
+
+    def reset_time(self) -> None:
+        """Forget every time-stamped history (chunks, odometry, sensor stamps): the clock jumped
+        back (a simulator reset). The guard keeps its state: only /wbc/reset_guard releases it."""
+        self.queue = TargetQueue(self.config.scheduler)
+        self.odom.clear()
+        self._odom_stamp = -math.inf
+        self._joint_stamp = -math.inf
+        self._wrench_stamp[:] = -math.inf
+        self._new_wrench = [False, False]
+        self._chunk_fault = ""
+        self._any_chunk = False
+        self._gripper_known = False
+        self._mode = IDLE
+
+    def step(self, now: float) -> ControlOutput:
+        """One control cycle at time ``now`` (s, the clock the stamps use)."""
+        cfg = self.config
+        if now < self._last_now:
+            self.reset_time()
+            self._last_now = now
+            return self._hold(now, IDLE, f"clock jumped back to {now:.3f} s: chunk and odometry histories cleared")
+        self._last_now = now
+        # 1. Guard, on every fresh finite reading.
+        for k in range(2):
+            if self._new_wrench[k]:
+                self._new_wrench[k] = False
+                self.guard.check(SIDES[k], self._wrench[k, :3], self._wrench[k, 3:])
+        if self.guard.latched:
+            return self._hold(now, LATCHED, self.guard.reason())
+        # 2. Inputs.
+        fault = self._input_fault(now)
+        if fault:
+            return self._hold(now, HOLDING, fault)
+        if self._chunk_fault:
+            return self._hold(now, HOLDING, self._chunk_fault)
+        if not self._any_chunk:
+            return self._hold(now, IDLE, "no action chunk received yet")
+        age = now - self.queue.newest_stamp
+        if age > cfg.scheduler.chunk_timeout_s:
+            return self._hold(
+                now, HOLDING, f"no chunk newer than {cfg.scheduler.chunk_timeout_s:g} s (newest is {age:.3f} s old)"
+            )
+        q = self.q
+        q[:3] = self._odom_position
+        q[3:7] = self._odom_quat
+        q[self._required_idx_q] = self._joint_positions
+        # 3.-5. Targets.
+        ik = self.ik
+        ik.forward(q)
+        restart = self._mode != TRACKING
+        if restart:
+            for k in range(2):
+                pose = ik.ee_pose(k)
+                self.filters[k].reset(pose.translation, pose.rotation)
+                self.admittance[k].reset()
+                if self.wrench_filters is not None:
+                    self.wrench_filters[k].reset(self._wrench[k])
+            self.look_filter.initialized = False
+        self.queue.drop_past(now)
+        self.queue.sample(now, self._values, self._rotations)
+        out = self.output
+        for k in range(2):
+            filt = self.filters[k]
+            filt.update(self._positions[k], self._rotations[k])
+            R_ee = ik.ee_pose(k).rotation
+            wrench = self._wrench[k]
+            if self.wrench_filters is not None:
+                self.wrench_filters[k].update(wrench)
+                wrench = self.wrench_filters[k].value
+            self.admittance[k].update(wrench[:3], wrench[3:], R_ee, filt.rotation)
+            self.admittance[k].apply(filt.position, filt.rotation, out.target_positions[k], out.target_rotations[k])
+        # 6. IK, with the commanded targets' motion over the last cycle fed forward.
+        result = ik.solve(q, out.target_positions, out.target_rotations, cfg.ik.feedforward, restart)
+        self.last_ik = result
+        if not result.ok:
+            return self._hold(now, HOLDING, result.reason)
+        velocity = out.velocity
+        velocity[:] = 0.0
+        velocity[self._cmd_qp] = result.velocity[N_BASE:]
+        if cfg.head.look_at_enabled and self.queue.has_look_at and np.all(np.isfinite(self._look)):
+            self.look_filter.update(self._look)
+            velocity[self._cmd_head] = self.head.velocity(self.data, q, self.look_filter.value)
+        n_act = len(REQUIRED_JOINTS)
+        np.matmul(self._wheel_matrix, result.velocity[:N_BASE], out=velocity[n_act:])
+        dt = cfg.dt
+        np.multiply(velocity[:n_act], dt, out=out.position[:n_act])
+        out.position[:n_act] += self._joint_positions
+        out.position[n_act:] = self._wheel_positions + dt * velocity[n_act:]
+        self._gripper[:] = self._grippers
+        self._gripper_known = True
+        out.gripper[:] = self._gripper
+        out.command_valid = True
+        status = out.status
+        status.mode = TRACKING
+        status.reason = ""
+        status.left_position_error = float(result.position_errors[0])
+        status.right_position_error = float(result.position_errors[1])
+        status.left_orientation_error = float(result.orientation_errors[0])
+        status.right_orientation_error = float(result.orientation_errors[1])
+        status.qp_solve_time = result.solve_time_s
+        self._finish_status(now)
+        self._mode = TRACKING
+        self._reason = ""
+        return out

@@ -1,0 +1,191 @@
+"""controller_node: the 100 Hz whole-body controller on ROS 2 (a thin shell around
+`mof_core.control.controller.WholeBodyController`).
+
+Subscribes /mof/action_chunk (mof_msgs/ActionChunk), /joint_states (sensor_msgs/JointState),
+/odom (nav_msgs/Odometry), /left_ee/wrench and /right_ee/wrench (geometry_msgs/WrenchStamped);
+publishes /wbc/joint_command (sensor_msgs/JointState, velocities) every cycle once the first
+chunk has given a gripper command (before it, nothing: a zero command would open a hand that a
+task starts closed on an object; the robot's command timeout keeps it still), and
+/wbc/status (mof_msgs/ControllerStatus) every ``status_every_n_cycles`` cycles; serves
+/wbc/reset_guard (std_srvs/Trigger).
+
+Parameters: every field of `ControllerConfig` under its dotted name (``ik.position_weight``,
+``guard.force_limit_n``, ...), defaults from the dataclass, normally loaded from
+config/controller.yaml with ``--ros-args --params-file``. The timer runs on the node's clock, so
+``use_sim_time:=true`` makes the controller follow /clock.
+
+The node converts messages (mof_ros.messages) and calls the core; a message the converters refuse
+is reported to the core, which holds the robot and says why on /wbc/status.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+
+from geometry_msgs.msg import WrenchStamped
+from mof_msgs.msg import ActionChunk, ControllerStatus
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from mof_core import robot_model
+from mof_core.control.chunk import ActionChunkData
+from mof_core.control.config import NODE_NAME, ControllerConfig
+from mof_core.control.controller import TRACKING, WholeBodyController
+from mof_ros import messages
+from mof_ros.runtime import run_node
+
+_NS = 1e-9
+_NUMBERS = re.compile(r"-?\d+(\.\d+)?")
+
+
+class ControllerNode(Node):
+    """Parameters, subscriptions, the control timer and message conversion; nothing else."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        defaults = ControllerConfig().to_flat()
+        for name, value in defaults.items():
+            self.declare_parameter(name, value)
+        flat = {name: self.get_parameter(name).value for name in defaults}
+        self.config = ControllerConfig.from_flat(flat)  # ValueError names a bad parameter
+        self.controller = WholeBodyController(self.config)
+        reliable = QoSProfile(depth=10)
+        self.create_subscription(ActionChunk, "/mof/action_chunk", self._on_chunk, reliable)
+        self.create_subscription(JointState, "/joint_states", self._on_joint_states, qos_profile_sensor_data)
+        self.create_subscription(Odometry, "/odom", self._on_odom, qos_profile_sensor_data)
+        self.create_subscription(WrenchStamped, "/left_ee/wrench", self._on_left_wrench, qos_profile_sensor_data)
+        self.create_subscription(WrenchStamped, "/right_ee/wrench", self._on_right_wrench, qos_profile_sensor_data)
+        self.command_pub = self.create_publisher(JointState, "/wbc/joint_command", reliable)
+        self.status_pub = self.create_publisher(ControllerStatus, "/wbc/status", reliable)
+        self.create_service(Trigger, "/wbc/reset_guard", self._on_reset_guard)
+        self._command = JointState()
+        self._command.name = list(robot_model.COMMAND_JOINTS)
+        self._cycle = 0
+        self._last_log_key = ""
+        self.timer = self.create_timer(self.config.dt, self._on_timer)
+        self.get_logger().info(
+            f"controller at {self.config.rate_hz:g} Hz, model {self.config.model_path or 'default'}, "
+            f"guard {self.config.guard.force_limit_n:g} N / {self.config.guard.torque_limit_nm:g} N·m"
+        )
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * _NS
+
+    # ---------------------------------------------------------------------------- inputs
+    def _on_chunk(self, msg: ActionChunk) -> None:
+        try:
+            data = messages.action_chunk_from_msg(msg)
+        except ValueError as exc:
+            self.controller.input_fault("chunk", str(exc))
+            self.get_logger().warn(f"action chunk refused: {exc}")
+            return
+        chunk = ActionChunkData(
+            stamp=data.stamp_ns * _NS,
+            dt=data.dt,
+            horizon=data.horizon,
+            action_dim=data.action_dim,
+            channel_names=data.channel_names,
+            actions=data.actions,
+            frame_id=data.frame_id,
+        )
+        reason = self.controller.submit_chunk(chunk, self._now())
+        if reason:
+            self.get_logger().warn(f"action chunk refused: {reason}")
+
+    def _on_joint_states(self, msg: JointState) -> None:
+        try:
+            data = messages.joint_state_from_msg(msg)
+        except ValueError as exc:
+            self.controller.input_fault("joint_states", str(exc))
+            return
+        self.controller.set_joint_state(data.stamp_ns * _NS, data.names, data.position)
+
+    def _on_odom(self, msg: Odometry) -> None:
+        try:
+            data = messages.odometry_from_msg(msg)
+        except ValueError as exc:
+            self.controller.input_fault("odom", str(exc))
+            return
+        self.controller.set_odom(data.stamp_ns * _NS, data.pose)
+
+    def _on_left_wrench(self, msg: WrenchStamped) -> None:
+        self._on_wrench("left", msg)
+
+    def _on_right_wrench(self, msg: WrenchStamped) -> None:
+        self._on_wrench("right", msg)
+
+    def _on_wrench(self, side: str, msg: WrenchStamped) -> None:
+        try:
+            stamp_ns, wrench = messages.wrench_from_msg(msg)
+        except ValueError as exc:
+            self.controller.input_fault(f"{side}_wrench", str(exc))
+            return
+        expected = robot_model.EE_FRAMES[side].name
+        if msg.header.frame_id not in (expected, ""):
+            self.controller.input_fault(f"{side}_wrench", f"frame_id {msg.header.frame_id!r}, expected {expected!r}")
+            return
+        self.controller.set_wrench(side, stamp_ns * _NS, wrench[:3], wrench[3:])
+
+    def _on_reset_guard(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        was = self.controller.guard.latched
+        self.controller.reset_guard()
+        response.success = True
+        response.message = "guard released" if was else "guard was not latched"
+        self.get_logger().info(f"/wbc/reset_guard: {response.message}")
+        return response
+
+    # ---------------------------------------------------------------------------- cycle
+    def _on_timer(self) -> None:
+        now_msg = self.get_clock().now()
+        try:
+            out = self.controller.step(now_msg.nanoseconds * _NS)
+        except Exception as exc:  # a bug must not leave the last velocities applied: hold
+            self.get_logger().error(f"controller step failed, holding: {type(exc).__name__}: {exc}")
+            out = self.controller.fail_safe(now_msg.nanoseconds * _NS, f"internal error: {type(exc).__name__}: {exc}")
+        if out.command_valid:  # before the first chunk there is no gripper command to hold
+            cmd = self._command
+            cmd.header.stamp = now_msg.to_msg()
+            cmd.velocity = [*out.velocity.tolist(), 0.0, 0.0]
+            cmd.position = [*out.position.tolist(), *out.gripper.tolist()]
+            self.command_pub.publish(cmd)
+        status = out.status
+        key = status.mode + ":" + _NUMBERS.sub("#", status.reason)
+        if key != self._last_log_key:  # log each change of mode or kind of reason once
+            self._last_log_key = key
+            if status.mode == TRACKING:
+                self.get_logger().info("tracking")
+            else:
+                self.get_logger().warn(f"{status.mode}: {status.reason}")
+        self._cycle += 1
+        if self._cycle % self.config.status_every_n_cycles == 0:
+            self.status_pub.publish(self._status_msg(status, now_msg))
+
+    def _status_msg(self, status, now_msg) -> ControllerStatus:  # type: ignore[no-untyped-def]
+        msg = ControllerStatus()
+        msg.header.stamp = now_msg.to_msg()
+        msg.mode = status.mode
+        msg.reason = status.reason
+        msg.guard_latched = bool(status.guard_latched)
+        msg.guard_side = status.guard_side
+        w = status.guard_wrench
+        msg.guard_wrench.force.x, msg.guard_wrench.force.y, msg.guard_wrench.force.z = (float(v) for v in w[:3])
+        msg.guard_wrench.torque.x, msg.guard_wrench.torque.y, msg.guard_wrench.torque.z = (float(v) for v in w[3:])
+        msg.left_position_error = float(status.left_position_error)
+        msg.right_position_error = float(status.right_position_error)
+        msg.left_orientation_error = float(status.left_orientation_error)
+        msg.right_orientation_error = float(status.right_orientation_error)
+        msg.qp_solve_time = float(status.qp_solve_time)
+        msg.chunk_age = float(status.chunk_age)
+        return msg
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(ControllerNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
