@@ -1,0 +1,160 @@
+"""The whole loop, three node processes on sim time: sim_bridge_node → policy_node → controller_node.
+
+Chunks flow (one per replan period of sim time, stamped at the newest observation), the
+controller tracks them, /mof/router_weights carries the expert names with weights summing to 1;
+then the policy node is killed (SIGKILL, as a crash) and the controller, once its newest chunk is
+older than its timeout, holds: zero joint velocities and mode ``holding``.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mof_ros import messages as m
+from tests.ros._checkpoint import loop_checkpoint
+from tests.ros.rosutil import REPO_ROOT, executable, processes, read_logs
+
+pytestmark = pytest.mark.ros
+CONFIG = REPO_ROOT / "config"
+REPLAN = 1.6
+#: the controller's chunk timeout for this test (s of sim time; config/controller.yaml says 5).
+CHUNK_TIMEOUT = 3.0
+S = 1e9
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:  # type: ignore[no-untyped-def]
+    return loop_checkpoint(tmp_path_factory.getbasetemp())
+
+
+class LoopProbe:
+    """Subscribes, on sim time, to what the loop publishes."""
+
+    def __init__(self, domain_id: int) -> None:
+        import rclpy
+        from mof_msgs.msg import ActionChunk, ControllerStatus, RouterWeights
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.parameter import Parameter
+        from sensor_msgs.msg import JointState
+
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node("mof_test_loop_probe", context=self.context,
+                                      parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+        self.lock = threading.Lock()
+        self.chunks: list[m.ActionChunkData] = []
+        self.weights: list[m.RouterWeightsData] = []
+        self.status: list[tuple[float, str, str, float, float]] = []
+        self.commands: list[tuple[float, np.ndarray]] = []
+        sub = self.node.create_subscription
+        sub(ActionChunk, "/mof/action_chunk", lambda msg: self._add(self.chunks, m.action_chunk_from_msg(msg)), 10)
+        sub(RouterWeights, "/mof/router_weights", lambda msg: self._add(self.weights, m.router_weights_from_msg(msg)), 10)
+        sub(ControllerStatus, "/wbc/status", self._on_status, 50)
+        sub(JointState, "/wbc/joint_command", self._on_command, 50)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def _add(self, where: list, item: object) -> None:
+        with self.lock:
+            where.append(item)
+
+    def _on_status(self, msg) -> None:  # type: ignore[no-untyped-def]
+        self._add(self.status, (m.stamp_to_ns(msg.header.stamp) / S, msg.mode, msg.reason,
+                                msg.left_position_error, msg.right_position_error))
+
+    def _on_command(self, msg) -> None:  # type: ignore[no-untyped-def]
+        self._add(self.commands, (self.now(), np.asarray(msg.velocity, dtype=float)))
+
+    def now(self) -> float:
+        return self.node.get_clock().now().nanoseconds / S
+
+    def wait(self, what: str, condition, timeout: float, procs) -> None:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + timeout
+        while not condition():
+            for p in procs:
+                assert p.poll() is None, f"{p.args[0]} exited with {p.returncode} while waiting for {what}"
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            time.sleep(0.1)
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_holding(
+    checkpoint: Path, ros_env: dict[str, str], ros_domain_id: int, tmp_path: Path
+) -> None:
+    sim = [executable("sim_bridge_node"), "--ros-args", "--params-file", str(CONFIG / "sim_bridge.yaml"),
+           "-p", "task:=lift_tray", "-p", "low_dim:=true"]
+    # The test's policy is trained for seconds, so its targets can drive a hand into the table; the
+    # wrench guard (tested on its own in tests/control) would then latch and mask the timeout hold
+    # this test is about, so its limits are lifted here.
+    controller = [executable("controller_node"), "--ros-args", "--params-file", str(CONFIG / "controller.yaml"),
+                  "-p", "use_sim_time:=true", "-p", f"scheduler.chunk_timeout_s:={CHUNK_TIMEOUT}",
+                  "-p", "guard.force_limit_n:=1000000.0", "-p", "guard.torque_limit_nm:=1000000.0"]
+    policy = [executable("policy_node"), "--ros-args", "--params-file", str(CONFIG / "policy.yaml"),
+              "-p", "use_sim_time:=true", "-p", f"checkpoint:={checkpoint}", "-p", f"replan_period:={REPLAN}",
+              "-p", "num_threads:=1"]
+    probe = LoopProbe(ros_domain_id)
+    try:
+        with processes(sim, controller, policy, env=ros_env, log_dir=tmp_path / "logs") as procs:
+            try:
+                # --- the loop runs: chunks over at least 5 s of sim time
+                probe.wait("3 chunks", lambda: len(probe.chunks) >= 3, 150.0, procs)
+                t_first = probe.chunks[0].stamp_ns / S
+                probe.wait("5 s of sim time", lambda: probe.now() > t_first + 5.0, 60.0, procs)
+                with probe.lock:
+                    chunks, weights = list(probe.chunks), list(probe.weights)
+                    status = [s for s in probe.status if s[0] >= t_first]
+                    commands = [c for c in probe.commands if c[0] >= t_first]
+
+                # --- the policy node dies; the controller must hold once its chunk times out
+                procs[2].send_signal(signal.SIGKILL)
+                procs[2].wait(timeout=10)
+                t_kill = probe.now()
+                t_last_chunk = max(c.stamp_ns for c in probe.chunks) / S
+                probe.wait("the chunk timeout", lambda: probe.now() > t_last_chunk + CHUNK_TIMEOUT + 1.0, 60.0,
+                           procs[:2])
+                with probe.lock:
+                    after = [s for s in probe.status if s[0] > t_last_chunk + CHUNK_TIMEOUT + 0.3]
+                    held = [v for t, v in probe.commands if t > t_last_chunk + CHUNK_TIMEOUT + 0.3]
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}\n{read_logs(tmp_path / 'logs')}") from exc
+    finally:
+        probe.close()
+    logs = read_logs(tmp_path / "logs")
+
+    # chunks: one per replan period of sim time, horizon 16 at 0.2 s, the canonical 20-D layout
+    assert all(c.horizon == 16 and c.action_dim == 20 and c.dt == 0.2 and c.frame_id == "base" for c in chunks)
+    gaps = np.diff([c.stamp_ns / S for c in chunks])
+    assert np.all(gaps >= REPLAN - 0.05), gaps
+    # router weights: the experts' names, late-phase weights summing to 1, one message per chunk
+    assert len(weights) >= len(chunks) - 1
+    for w in weights:
+        assert w.expert_names == ("base_rel", "left", "right", "rel_traj")
+        assert abs(w.weights.sum() - 1.0) < 1e-5
+    # the controller tracks: from its first chunk on it reports `tracking` and moves the joints
+    first = next(i for i, s in enumerate(status) if s[1] == "tracking")
+    status = status[first:]
+    modes = [s[1] for s in status]
+    assert modes and modes.count("tracking") >= 0.8 * len(modes), (sorted(set(modes)), logs[-4000:])
+    tracking = [s for s in status if s[1] == "tracking"]
+    errors = np.array([[s[3], s[4]] for s in tracking])
+    assert np.all(np.isfinite(errors))
+    # the low-passed targets start at the hands: the first tracking cycles are within a few cm
+    assert errors[:5].max() < 0.05, errors[:5]
+    assert any(np.abs(v).max() > 1e-3 for _, v in commands)  # it moves the robot
+    # after the policy died: holding, all joint velocities zero
+    assert t_kill < t_last_chunk + CHUNK_TIMEOUT
+    assert after and all(s[1] == "holding" for s in after), sorted({(s[1], s[2]) for s in after})
+    assert held and all(np.abs(v).max() == 0.0 for v in held)

@@ -1,0 +1,156 @@
+"""policy_node in its own process: chunks and router weights from a real checkpoint, staleness,
+a checkpoint that is missing, /mof/reset, and a clean SIGINT stop."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mof_ros import messages as m
+from tests.ros._checkpoint import loop_checkpoint
+from tests.ros.rosutil import REPO_ROOT, executable, stop_process
+
+pytestmark = pytest.mark.ros
+PUBLISHER = str(REPO_ROOT / "tests" / "ros" / "_sensor_publisher.py")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:  # type: ignore[no-untyped-def]
+    return loop_checkpoint(tmp_path_factory.getbasetemp())
+
+
+class Listener:
+    """Collects /mof/action_chunk and /mof/router_weights in this process (real rclpy)."""
+
+    def __init__(self, domain_id: int) -> None:
+        import rclpy
+        from mof_msgs.msg import ActionChunk, RouterWeights
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node("mof_test_policy_listener", context=self.context)
+        self.chunks: list[tuple[float, m.ActionChunkData]] = []
+        self.weights: list[m.RouterWeightsData] = []
+        self.node.create_subscription(ActionChunk, "/mof/action_chunk",
+                                      lambda msg: self.chunks.append((time.time(), m.action_chunk_from_msg(msg))), 10)
+        self.node.create_subscription(RouterWeights, "/mof/router_weights",
+                                      lambda msg: self.weights.append(m.router_weights_from_msg(msg)), 10)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def wait_chunks(self, n: int, timeout: float, proc: subprocess.Popen) -> None:
+        deadline = time.monotonic() + timeout
+        while len(self.chunks) < n or len(self.weights) < n:
+            assert proc.poll() is None, "policy_node exited"
+            assert time.monotonic() < deadline, f"only {len(self.chunks)} chunks within {timeout} s"
+            time.sleep(0.1)
+
+    def call_reset(self) -> tuple[bool, str]:
+        from std_srvs.srv import Trigger
+
+        client = self.node.create_client(Trigger, "/mof/reset")
+        assert client.wait_for_service(timeout_sec=20.0)
+        future = client.call_async(Trigger.Request())
+        deadline = time.monotonic() + 20.0
+        while not future.done() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        result = future.result()
+        return result.success, result.message
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def _policy_node(checkpoint: Path, env: dict[str, str], log: Path, *extra: str) -> subprocess.Popen:
+    cmd = [executable("policy_node"), "--ros-args", "--params-file", str(REPO_ROOT / "config" / "policy.yaml"),
+           "-p", f"checkpoint:={checkpoint}", "-p", "replan_period:=0.8", "-p", "num_threads:=1", *extra]
+    return subprocess.Popen(cmd, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=REPO_ROOT)
+
+
+def test_chunks_and_router_weights_flow(checkpoint: Path, ros_env: dict[str, str], ros_domain_id: int,
+                                        tmp_path: Path) -> None:
+    from mof_core.train.checkpoint import load_policy
+
+    policy = load_policy(checkpoint)
+    sensors = subprocess.Popen([sys.executable, PUBLISHER, "-1"], env=ros_env, cwd=REPO_ROOT)
+    node = _policy_node(checkpoint, ros_env, tmp_path / "policy.log")
+    listener = Listener(ros_domain_id)
+    try:
+        listener.wait_chunks(3, timeout=90.0, proc=node)
+        ok, message = listener.call_reset()
+        assert ok and "cleared" in message
+        n_before = len(listener.chunks)
+        listener.wait_chunks(n_before + 1, timeout=30.0, proc=node)  # planning resumes after a reset
+        node.send_signal(signal.SIGINT)
+        node.wait(timeout=20)
+    finally:
+        listener.close()
+        stop_process(node)
+        stop_process(sensors)
+    log = (tmp_path / "policy.log").read_text()
+    assert node.returncode == 0 and "Traceback" not in log, log
+    chunks = [c for _, c in listener.chunks]
+    for chunk in chunks:
+        assert chunk.horizon == policy.config.horizon and chunk.action_dim == 20 and chunk.dt == 0.2
+        assert chunk.channel_names == tuple(policy.layout.channel_names) and chunk.frame_id == "base"
+    # one chunk per replan period of the observations' clock, stamped at the newest observation
+    gaps = np.diff([c.stamp_ns for c in chunks[:3]]) / 1e9
+    assert np.all(gaps >= 0.8 - 0.02), gaps
+    for arrival, chunk in listener.chunks:
+        assert 0.0 <= arrival - chunk.stamp_ns / 1e9 < 5.0  # wall clock here: latency is small
+    stamps = {c.stamp_ns for c in chunks}
+    for w in listener.weights:
+        assert w.expert_names == ("base_rel", "left", "right", "rel_traj") and w.mode == "router"
+        assert abs(w.weights.sum() - 1.0) < 1e-5 and w.per_step.shape[1] == 4
+        np.testing.assert_allclose(w.weights, w.per_step[-4:].mean(axis=0), atol=1e-5)
+        assert w.stamp_ns in stamps  # one router message per chunk, same stamp
+    assert "inference latency" in log
+
+
+def test_stale_observations_give_no_chunk(checkpoint: Path, ros_env: dict[str, str], ros_domain_id: int,
+                                          tmp_path: Path) -> None:
+    node = _policy_node(checkpoint, ros_env, tmp_path / "policy.log")
+    listener = Listener(ros_domain_id)
+    sensors = None
+    try:
+        # the node is up (its first log line) before the sensors start, so odometry's 4 s are seen
+        deadline = time.monotonic() + 60
+        while "loaded" not in (tmp_path / "policy.log").read_text():
+            assert node.poll() is None and time.monotonic() < deadline, (tmp_path / "policy.log").read_text()
+            time.sleep(0.2)
+        sensors = subprocess.Popen([sys.executable, PUBLISHER, "4"], env=ros_env, cwd=REPO_ROOT)
+        listener.wait_chunks(1, timeout=30.0, proc=node)
+        time.sleep(4.0 + 1.5)  # odometry has stopped (older than max_obs_age 0.5 s); joint states go on
+        n = len(listener.chunks)
+        time.sleep(2.5)  # > 3 replan periods
+        assert len(listener.chunks) == n, "chunks kept coming on stale odometry"
+    finally:
+        listener.close()
+        if sensors is not None:
+            stop_process(sensors)
+        stop_process(node)
+    log = (tmp_path / "policy.log").read_text()
+    assert "no chunk: observations too old: newest 'odom'" in log, log
+
+
+def test_a_missing_checkpoint_stops_the_node_with_the_reason(ros_env: dict[str, str], tmp_path: Path) -> None:
+    missing = tmp_path / "no_such_checkpoint"
+    proc = subprocess.run([executable("policy_node"), "--ros-args", "-p", f"checkpoint:={missing}"], env=ros_env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert "fatal" in proc.stderr and str(missing) in proc.stderr and "does not exist" in proc.stderr, proc.stderr
+    proc = subprocess.run([executable("policy_node")], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "'checkpoint' is empty" in proc.stderr, proc.stderr
