@@ -40,13 +40,9 @@ controller_node:
       # First-order low-pass on the interpolated targets (Hz).
       cutoff_hz: 1.0
     admittance:
-      # The paper enables the admittance on the real robot (the values below). It is off here
-      # because this file drives the MuJoCo simulator: there, closing the fingers on the
-      # lift_tray handles presses them onto the plate with ~55 N, the admittance (300 N/m)
-      # yields the hand by 6 cm within 40 ms, and the following impacts trip the 120 N guard;
-      # replaying the scripted demonstrations through the controller then fails, and succeeds
-      # with it off (docs/controller.md). Set true on hardware.
-      enabled: false
+      # The paper's real-robot setting. The simulator overrides it with config/controller_sim.yaml
+      # (the reason is there and in docs/controller.md).
+      enabled: true
       # The direct force-control term acts on translation only; its gains are zero.
       mode: translation_force
       desired_wrench: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]

@@ -194,7 +194,7 @@ def child_commands(cfg: SimRunConfig) -> dict[str, list[str]]:
         sim += ["-p", "low_dim:=false", "-p", f"cameras:=[{','.join(repr(c) for c in cfg.cameras)}]"]
     else:
         sim += ["-p", "low_dim:=true"]  # the policy uses no images: no rendering
-    controller = [*node_command("controller_node"), "--ros-args", *_params_file("controller"),
+    controller = [*node_command("controller_node"), "--ros-args", *_params_file("controller"), *_params_file("controller_sim"),
                   "-p", "use_sim_time:=true"]
     policy = [*node_command("policy_node"), "--ros-args", *_params_file("policy"), "-p", "use_sim_time:=true",
               "-p", f"checkpoint:={cfg.checkpoint}", "-p", f"device:={cfg.device}",

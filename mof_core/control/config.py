@@ -362,18 +362,31 @@ class ControllerConfig:
         return cls.from_dict(nested)
 
     @classmethod
-    def from_yaml(cls, path: str | pathlib.Path, node_name: str = NODE_NAME) -> ControllerConfig:
-        """Load the ``<node_name>: ros__parameters:`` block of a ROS 2 parameters file."""
+    def from_yaml(cls, *paths: str | pathlib.Path, node_name: str = NODE_NAME) -> ControllerConfig:
+        """Load the ``<node_name>: ros__parameters:`` block of ROS 2 parameters files.
+
+        Several files merge as several ``--params-file`` arguments do: a later file overrides
+        the parameters it names (e.g. ``from_yaml(DEFAULT_YAML, SIM_YAML)``).
+        """
         import yaml
 
-        path = pathlib.Path(path)
-        data = yaml.safe_load(path.read_text())
-        try:
-            params = data[node_name]["ros__parameters"]
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"{path}: no '{node_name}: ros__parameters:' block") from exc
-        params = {k: v for k, v in params.items() if k != "use_sim_time"}
-        return cls.from_dict(params)
+        if not paths:
+            raise ValueError("from_yaml needs at least one parameters file")
+        merged: dict[str, Any] = {}
+        for path in map(pathlib.Path, paths):
+            data = yaml.safe_load(path.read_text())
+            try:
+                params = data[node_name]["ros__parameters"]
+            except (KeyError, TypeError) as exc:
+                raise ValueError(f"{path}: no '{node_name}: ros__parameters:' block") from exc
+            for key, value in params.items():
+                if key == "use_sim_time":
+                    continue
+                if isinstance(value, dict) and isinstance(merged.get(key), dict):
+                    merged[key] = {**merged[key], **value}
+                else:
+                    merged[key] = value
+        return cls.from_dict(merged)
 
 
 def _unlist(value: Any) -> Any:
@@ -392,3 +405,5 @@ _SECTIONS: dict[str, type] = {
 
 #: Default location of the node's parameters file in the source tree.
 DEFAULT_YAML = pathlib.Path(__file__).resolve().parents[2] / "config" / "controller.yaml"
+#: Overrides for the MuJoCo simulator, applied after DEFAULT_YAML.
+SIM_YAML = DEFAULT_YAML.with_name("controller_sim.yaml")

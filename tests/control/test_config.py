@@ -12,6 +12,7 @@ from mof_core import robot_model as rm
 from mof_core.control.config import (
     DEFAULT_YAML,
     NODE_NAME,
+    SIM_YAML,
     AdmittanceConfig,
     ControllerConfig,
     GuardConfig,
@@ -21,8 +22,8 @@ from mof_core.control.config import (
 
 #: Left out of the YAML on purpose: they follow robot_model.HOME_POSITIONS (see the YAML comment).
 FOLLOW_HOME = {"ik.torso_nominal", "ik.arm_nominal"}
-#: The YAML drives the simulator and differs from the paper's defaults here, and only here
-#: (the reason is in the YAML and in docs/controller.md).
+#: config/controller_sim.yaml differs from the paper's defaults here, and only here (the reason
+#: is in that file and in docs/controller.md).
 SIM_OVERRIDES = {"admittance.enabled": False}
 
 
@@ -55,12 +56,19 @@ def test_yaml_names_every_field_with_the_default_value() -> None:
     assert set(defaults) - set(flat_yaml) == FOLLOW_HOME
     assert set(flat_yaml) <= set(defaults)
     for key, value in flat_yaml.items():
-        assert value == SIM_OVERRIDES.get(key, defaults[key]), key
+        assert value == defaults[key], key
         # ROS refuses an int where the declared parameter is a double: floats stay floats.
         assert type(value) is type(defaults[key]) or (isinstance(value, list) and all(isinstance(v, float) for v in value)), key
-    from_yaml = ControllerConfig.from_yaml(DEFAULT_YAML)
-    assert from_yaml.admittance.enabled is False
-    assert dataclasses.replace(from_yaml, admittance=ControllerConfig().admittance) == ControllerConfig()
+    assert ControllerConfig.from_yaml(DEFAULT_YAML) == ControllerConfig()
+
+
+def test_sim_yaml_overrides_only_what_it_names() -> None:
+    params = yaml.safe_load(SIM_YAML.read_text())[NODE_NAME]["ros__parameters"]
+    flat = {f"{k}.{kk}": vv for k, v in params.items() for kk, vv in v.items()}
+    assert flat == SIM_OVERRIDES
+    sim = ControllerConfig.from_yaml(DEFAULT_YAML, SIM_YAML)
+    assert sim.admittance.enabled is False
+    assert dataclasses.replace(sim, admittance=ControllerConfig().admittance) == ControllerConfig()
 
 
 def test_round_trips() -> None:

@@ -8,7 +8,7 @@ import numpy as np
 
 from mof_core.action_space import ActionLayout
 from mof_core.control.chunk import ActionChunkData
-from mof_core.control.config import DEFAULT_YAML, ControllerConfig
+from mof_core.control.config import DEFAULT_YAML, SIM_YAML, ControllerConfig
 from mof_core.control.controller import TRACKING, WholeBodyController
 from sim_bridge.actuation import JointCommand
 from sim_bridge.model import SimModelConfig
@@ -39,7 +39,7 @@ def test_scripted_lift_tray_demo_replays_to_success_through_the_controller() -> 
     assert demo.success
     actions = demo.arrays()["action"].astype(float)
     env.reset(seed)  # the same scene again
-    controller = WholeBodyController(ControllerConfig.from_yaml(DEFAULT_YAML), pinocchio_model())
+    controller = WholeBodyController(ControllerConfig.from_yaml(DEFAULT_YAML, SIM_YAML), pinocchio_model())
 
     def feed() -> None:
         t = env.time

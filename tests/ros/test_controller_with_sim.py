@@ -28,7 +28,8 @@ def test_controller_tracks_a_chunk_in_the_simulator(ros_env, ros_domain_id, tmp_
     from tests.control.helpers import STATE_JOINTS, ee_poses, pinocchio_model
 
     sim = [executable("sim_bridge_node"), "--ros-args", "--params-file", "config/sim_bridge.yaml", "-p", "low_dim:=true"]
-    ctl = [executable("controller_node"), "--ros-args", "--params-file", "config/controller.yaml", "-p", "use_sim_time:=true"]
+    ctl = [executable("controller_node"), "--ros-args", "--params-file", "config/controller.yaml",
+           "--params-file", "config/controller_sim.yaml", "-p", "use_sim_time:=true"]
     logs = tmp_path / "logs"
     with processes(sim, ctl, env=ros_env, log_dir=logs):
         wait_for_nodes(ros_domain_id, ["sim_bridge_node", "controller_node"], timeout=90)

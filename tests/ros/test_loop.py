@@ -100,6 +100,7 @@ def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_
     # wrench guard (tested on its own in tests/control) would then latch and mask the timeout hold
     # this test is about, so its limits are lifted here.
     controller = [executable("controller_node"), "--ros-args", "--params-file", str(CONFIG / "controller.yaml"),
+                  "--params-file", str(CONFIG / "controller_sim.yaml"),
                   "-p", "use_sim_time:=true", "-p", f"scheduler.chunk_timeout_s:={CHUNK_TIMEOUT}",
                   "-p", "guard.force_limit_n:=1000000.0", "-p", "guard.torque_limit_nm:=1000000.0"]
     policy = [executable("policy_node"), "--ros-args", "--params-file", str(CONFIG / "policy.yaml"),
