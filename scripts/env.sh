@@ -24,6 +24,9 @@ done
 # DDS discovery must never leave loopback on these machines.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-42}"
+# torch's OpenMP threads spin-wait by default; on a loaded 2-core machine that made a training
+# step 5-28x slower (measured): sleep instead.
+export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
 export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-$MUJOCO_GL}"
 export MOF_ROOT="$_mof_root"

@@ -1,0 +1,1 @@
+"""Neural network pieces of the MoF policy: denoisers (U-Net, DiT), encoders, router, stacked experts."""

@@ -1,0 +1,459 @@
+"""Stacked-expert execution: all frame experts of one denoising step as one batched computation.
+
+MoF evaluates E expert denoisers on the same step (eq. 1). Run one after another, each is a
+sequence of skinny matrix products (batch 1, horizon ≤ 32) whose cost is reading its weights;
+the loop also pays the per-operator overhead E times. Here the experts' weights are stacked
+along a leading expert axis and every layer becomes one batched product over that axis,
+Y_e = X_e W_eᵀ + b_e (`mof_core.models.skinny_gemm.batched_linear`: a streaming AVX-512 kernel
+for the skinny inference case, ``torch.baddbmm`` otherwise):
+
+* Conv1d (kernel κ, stride s, padding p) as im2col: y_e = unfold(x_e) W_eᵀ + b_e with
+  W_e ∈ ℝ^{O×Cκ} and unfold(x_e) ∈ ℝ^{BT'×Cκ};
+* ConvTranspose1d (κ=4, s=2, p=1, Diffusion Policy's upsampler) as one product
+  Y_e = x_e W_e ∈ ℝ^{BT×O×4} followed by the overlap-add
+  y[2t] = Y₁[t] + Y₃[t−1],  y[2t+1] = Y₂[t] + Y₀[t+1];
+* GroupNorm per (expert, sample, group) over (channels of the group, time);
+* FiLM: all residual blocks' conditioning Linears are one stacked matrix, so the FiLM
+  parameters of every denoising step of a chunk are one product per chunk (`film_table`)
+  instead of one small product per block per step. This is exact: the FiLM input
+  z_k = [e_k, c] depends on the step only through the step embedding. `StackedDiT` does the
+  same for the DiT's adaLN modulations.
+
+Activations use the layout (E, B, T, C) (channels last), so each product's output is the next
+layer's input. The per-expert loop (`loop_unet`) is the reference; the stacked executors equal
+it to float round-off (tests: ≤ 1e-4 in fp32). Under ``torch.no_grad`` / inference mode the
+stacked weights are cached and rebuilt when any expert parameter changes (tracked by the
+tensors' version counters, which in-place optimizer steps and ``load_state_dict`` bump); with
+gradients enabled they are stacked afresh each call, so gradients flow to every expert's own
+parameters.
+
+`VmapExperts` is the generic path for any same-architecture module: ``torch.func.vmap`` over
+``functional_call`` with the stacked parameters.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.func import functional_call, vmap
+
+from mof_core.models.dit import DiTDenoiser
+from mof_core.models.skinny_gemm import batched_linear
+from mof_core.models.unet1d import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
+
+
+def loop_unet(
+    experts: Sequence[nn.Module], sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None
+) -> torch.Tensor:
+    """Reference: run each expert on its own input. sample (E, B, T, D), global_cond (E, B, G)."""
+    if sample.shape[0] != len(experts):
+        raise ValueError(f"sample has {sample.shape[0]} expert rows for {len(experts)} experts")
+    outs = [m(sample[e], timestep, None if global_cond is None else global_cond[e]) for e, m in enumerate(experts)]
+    return torch.stack(outs)
+
+
+def _check_same_architecture(experts: Sequence[nn.Module]) -> None:
+    if not experts:
+        raise ValueError("need at least one expert")
+    ref = [(n, p.shape) for n, p in experts[0].named_parameters()]
+    for i, m in enumerate(experts[1:], start=1):
+        if [(n, p.shape) for n, p in m.named_parameters()] != ref:
+            raise ValueError(f"expert {i} does not have the same architecture as expert 0")
+
+
+class _Conv:
+    """Stacked Conv1d weights as a linear map of im2col patches: W (E, O, C·κ), b (E, O)."""
+
+    def __init__(self, convs: Sequence[nn.Conv1d]) -> None:
+        c0 = convs[0]
+        self.kernel, self.stride, self.padding = c0.kernel_size[0], c0.stride[0], c0.padding[0]  # type: ignore[index]
+        w = torch.stack([c.weight for c in convs])
+        self.weight = w.reshape(w.shape[0], w.shape[1], -1).contiguous()
+        self.bias = torch.stack([c.bias for c in convs])  # type: ignore[misc]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """x (E, B, T, C) → (E, B, T', O)."""
+        e, b, t, c = x.shape
+        if self.kernel == 1 and self.stride == 1:
+            cols = x.reshape(e, b * t, c)
+            t_out = t
+        else:
+            xp = F.pad(x, (0, 0, self.padding, self.padding)) if self.padding else x
+            patches = xp.unfold(2, self.kernel, self.stride)  # (E, B, T', C, κ): C-major like W
+            t_out = patches.shape[2]
+            cols = patches.reshape(e, b * t_out, c * self.kernel)
+        return batched_linear(cols, self.weight, self.bias).view(e, b, t_out, -1)
+
+
+class _ConvTranspose:
+    """Stacked ConvTranspose1d(C, O, 4, 2, 1): W (E, O·4, C) then the overlap-add."""
+
+    def __init__(self, convs: Sequence[nn.ConvTranspose1d]) -> None:
+        c0 = convs[0]
+        if (c0.kernel_size[0], c0.stride[0], c0.padding[0], c0.output_padding[0]) != (4, 2, 1, 0):
+            raise ValueError("stacked ConvTranspose1d supports kernel 4, stride 2, padding 1 only")
+        w = torch.stack([c.weight for c in convs])  # (E, C_in, O, 4)
+        self.out = w.shape[2]
+        self.weight = w.permute(0, 2, 3, 1).reshape(w.shape[0], self.out * 4, w.shape[1]).contiguous()
+        self.bias = torch.stack([c.bias for c in convs])[:, None, None, :]  # type: ignore[misc]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """x (E, B, T, C) → (E, B, 2T, O)."""
+        e, b, t, c = x.shape
+        y = batched_linear(x.reshape(e, b * t, c), self.weight, None).view(e, b, t, self.out, 4)
+        even = y[..., 1] + F.pad(y[..., 3], (0, 0, 1, 0))[:, :, :t]
+        odd = y[..., 2] + F.pad(y[:, :, 1:, :, 0], (0, 0, 0, 1))
+        return torch.stack((even, odd), dim=3).reshape(e, b, 2 * t, self.out) + self.bias
+
+
+class _GroupNorm:
+    """Stacked GroupNorm over (E, B, T, C): statistics per (e, b, group) over (T, C/G)."""
+
+    def __init__(self, norms: Sequence[nn.GroupNorm]) -> None:
+        self.groups, self.eps = norms[0].num_groups, norms[0].eps
+        self.weight = torch.stack([n.weight for n in norms])[:, None, None, :]
+        self.bias = torch.stack([n.bias for n in norms])[:, None, None, :]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        e, b, t, c = x.shape
+        g = x.view(e, b, t, self.groups, c // self.groups)
+        var, mean = torch.var_mean(g, dim=(2, 4), keepdim=True, correction=0)
+        g = (g - mean) * torch.rsqrt(var + self.eps)
+        return torch.addcmul(self.bias, g.view(e, b, t, c), self.weight)
+
+
+class _ConvBlock:
+    def __init__(self, blocks: Sequence[Conv1dBlock]) -> None:
+        self.conv = _Conv([b.block[0] for b in blocks])  # type: ignore[misc]
+        self.norm = _GroupNorm([b.block[1] for b in blocks])  # type: ignore[misc]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return F.mish(self.norm(self.conv(x)))
+
+
+class _ResBlock:
+    def __init__(self, blocks: Sequence[ConditionalResidualBlock1D], film_offset: int) -> None:
+        self.block0 = _ConvBlock([b.blocks[0] for b in blocks])  # type: ignore[misc]
+        self.block1 = _ConvBlock([b.blocks[1] for b in blocks])  # type: ignore[misc]
+        self.out_channels = blocks[0].out_channels
+        self.scale = blocks[0].cond_predict_scale
+        self.film_width = self.out_channels * (2 if self.scale else 1)
+        self.film_offset = film_offset
+        self.residual = _Conv([b.residual_conv for b in blocks]) if isinstance(blocks[0].residual_conv, nn.Conv1d) else None  # type: ignore[misc]
+
+    def __call__(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """x (E, B, T, C); film (E, B, F_total) FiLM table of this step (this block reads its columns)."""
+        out = self.block0(x)
+        emb = film[:, :, None, self.film_offset : self.film_offset + self.film_width]  # (E, B, 1, F)
+        if self.scale:
+            out = torch.addcmul(emb[..., self.out_channels :], emb[..., : self.out_channels], out)
+        else:
+            out = out + emb
+        out = self.block1(out)
+        return out + (x if self.residual is None else self.residual(x))
+
+
+class StackedUnet1D:
+    """E `ConditionalUnet1D` experts of one architecture, evaluated as one batched computation.
+
+    ``film_table(timesteps, global_cond)`` precomputes the FiLM parameters of every block for a
+    set of steps (E, F_total, S, B); ``forward(sample, film_step)`` runs one denoising step with
+    the table's column for that step. ``__call__(sample, timestep, global_cond)`` does both.
+    """
+
+    def __init__(self, experts: Sequence[ConditionalUnet1D]) -> None:
+        _check_same_architecture(experts)
+        self.experts = list(experts)
+        self._cache_key: tuple[tuple[int, int], ...] | None = None
+        self._weights: dict[str, object] | None = None
+
+    def __deepcopy__(self, memo: dict[int, object]) -> StackedUnet1D:
+        # a copied policy (EMA) gets an executor over its own copied experts, without the cache
+        return StackedUnet1D([copy.deepcopy(m, memo) for m in self.experts])
+
+    # ------------------------------------------------------------------ weights
+    def _param_key(self) -> tuple[tuple[int, int], ...]:
+        return tuple((p._version, p.data_ptr()) for m in self.experts for p in m.parameters())
+
+    def _build(self) -> dict[str, object]:
+        ex = self.experts
+        u0 = ex[0]
+        blocks_per_expert = [m.residual_blocks() for m in ex]
+        res: list[_ResBlock] = []
+        offset = 0
+        film_w, film_b = [], []
+        for j in range(len(blocks_per_expert[0])):
+            blocks = [bpe[j] for bpe in blocks_per_expert]
+            res.append(_ResBlock(blocks, offset))
+            offset += res[-1].film_width
+            film_w.append(torch.stack([b.cond_encoder[1].weight for b in blocks]))  # type: ignore[union-attr]
+            film_b.append(torch.stack([b.cond_encoder[1].bias for b in blocks]))  # type: ignore[union-attr]
+        enc = [m.diffusion_step_encoder for m in ex]
+        return {
+            "res": res,
+            "film_w": torch.cat(film_w, dim=1),  # (E, F_total, cond_dim)
+            "film_b": torch.cat(film_b, dim=1),  # (E, F_total)
+            "step_w1": torch.stack([s[1].weight for s in enc]),  # type: ignore[index]
+            "step_b1": torch.stack([s[1].bias for s in enc]),  # type: ignore[index]
+            "step_w2": torch.stack([s[3].weight for s in enc]),  # type: ignore[index]
+            "step_b2": torch.stack([s[3].bias for s in enc]),  # type: ignore[index]
+            "down": [_Conv([m.down_modules[i][2].conv for m in ex]) for i in range(len(u0.down_modules) - 1)],  # type: ignore[index,union-attr]
+            "up": [_ConvTranspose([m.up_modules[i][2].conv for m in ex]) for i in range(len(u0.up_modules))],  # type: ignore[index,union-attr]
+            "final_block": _ConvBlock([m.final_conv[0] for m in ex]),  # type: ignore[misc]
+            "final_conv": _Conv([m.final_conv[1] for m in ex]),  # type: ignore[misc]
+        }
+
+    def weights(self) -> dict[str, object]:
+        if torch.is_grad_enabled():
+            self._weights, self._cache_key = None, None
+            return self._build()
+        key = self._param_key()
+        if self._weights is None or key != self._cache_key:
+            self._weights, self._cache_key = self._build(), key
+        return self._weights
+
+    # ------------------------------------------------------------------ computation
+    @property
+    def n_experts(self) -> int:
+        return len(self.experts)
+
+    def _step_embeddings(self, timesteps: torch.Tensor) -> torch.Tensor:
+        """(N,) steps → (E, N, E_k) every expert's step embedding."""
+        w = self.weights()
+        sin = self.experts[0].diffusion_step_encoder[0](timesteps.to(w["step_w1"].device))  # type: ignore[index,union-attr]
+        sin = sin.expand(self.n_experts, -1, -1)
+        h = F.mish(batched_linear(sin, w["step_w1"], w["step_b1"]))  # type: ignore[arg-type]
+        return batched_linear(h, w["step_w2"], w["step_b2"])  # type: ignore[arg-type]
+
+    def _film(self, emb: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
+        """FiLM columns (E, N, F_total) from z = [e, c]: emb (E, N, E_k), cond (E, N, G)."""
+        w = self.weights()
+        z = emb if cond is None else torch.cat([emb, cond], dim=-1)
+        return batched_linear(F.mish(z), w["film_w"], w["film_b"])  # type: ignore[arg-type]
+
+    def _check_cond(self, global_cond: torch.Tensor | None) -> None:
+        g = self.experts[0].global_cond_dim
+        if g and (global_cond is None or global_cond.ndim != 3 or global_cond.shape[0] != self.n_experts or global_cond.shape[2] != g):
+            got = None if global_cond is None else tuple(global_cond.shape)
+            raise ValueError(f"global_cond must be ({self.n_experts}, B, {g}), got {got}")
+
+    def film_table(self, timesteps: torch.Tensor, global_cond: torch.Tensor | None) -> torch.Tensor:
+        """FiLM parameters (E, S, B, F_total) for steps (S,) and conditioning (E, B, G): every
+        denoising step of a chunk in one product."""
+        self._check_cond(global_cond)
+        timesteps = torch.as_tensor(timesteps).reshape(-1)
+        s, e = timesteps.shape[0], self.n_experts
+        b = 1 if global_cond is None else global_cond.shape[1]
+        emb = self._step_embeddings(timesteps)  # (E, S, E_k)
+        emb = emb[:, :, None, :].expand(e, s, b, emb.shape[-1]).reshape(e, s * b, -1)
+        cond = None if global_cond is None else global_cond[:, None].expand(e, s, b, global_cond.shape[-1]).reshape(e, s * b, -1)
+        return self._film(emb, cond).view(e, s, b, -1)
+
+    def film_per_sample(self, timesteps: torch.Tensor, global_cond: torch.Tensor | None) -> torch.Tensor:
+        """FiLM parameters (E, B, F_total) for one step per sample, timesteps (B,) (training)."""
+        self._check_cond(global_cond)
+        timesteps = torch.as_tensor(timesteps).reshape(-1)
+        if global_cond is not None and global_cond.shape[1] != timesteps.shape[0]:
+            raise ValueError(f"{timesteps.shape[0]} timesteps for a batch of {global_cond.shape[1]}")
+        return self._film(self._step_embeddings(timesteps), global_cond)
+
+    def forward(self, sample: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """One step: sample (E, B, T, D), film (E, B, F_total) → ε (E, B, T, D)."""
+        w = self.weights()
+        u0 = self.experts[0]
+        e, _, t, d = sample.shape
+        if e != self.n_experts or d != u0.input_dim or t % u0.horizon_multiple:
+            raise ValueError(f"sample must be ({self.n_experts}, B, T, {u0.input_dim}) with T a multiple of "
+                             f"{u0.horizon_multiple}, got {tuple(sample.shape)}")
+        x = sample
+        res: list[_ResBlock] = w["res"]  # type: ignore[assignment]
+        n_down = len(u0.down_modules)
+        skips = []
+        i = 0
+        for level in range(n_down):
+            x = res[i + 1](res[i](x, film), film)
+            i += 2
+            skips.append(x)
+            if level < n_down - 1:
+                x = w["down"][level](x)  # type: ignore[index]
+        for _ in range(2):
+            x = res[i](x, film)
+            i += 1
+        for level in range(len(u0.up_modules)):
+            x = torch.cat((x, skips.pop()), dim=-1)
+            x = res[i + 1](res[i](x, film), film)
+            i += 2
+            x = w["up"][level](x)  # type: ignore[index]
+        return w["final_conv"](w["final_block"](x))  # type: ignore[operator]
+
+    def __call__(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None) -> torch.Tensor:
+        """Same contract as `loop_unet`: timestep a scalar or one per sample (B,)."""
+        k = torch.as_tensor(timestep).reshape(-1)
+        b = sample.shape[1]
+        if k.numel() == 1:
+            k = k.expand(b)
+        if k.numel() != b:
+            raise ValueError(f"timestep must be a scalar or have one entry per sample ({b}), got {k.numel()}")
+        return self.forward(sample, self.film_per_sample(k, global_cond))
+
+
+class StackedDiT:
+    """E `DiTDenoiser` experts of one architecture as one batched computation.
+
+    The adaLN modulations of every block depend on the step only through c = e_k + W_c o, so
+    (as for the U-Net's FiLM) the modulations of all blocks for all steps of a chunk are one
+    product per chunk (`film_table`, (E, S, B, 6·d·L + 2·d)); a step then runs the token path
+    only: per layer the stacked qkv / attention-output / MLP products over E and the attention
+    as one batched product over (expert, sample, head).
+    """
+
+    def __init__(self, experts: Sequence[DiTDenoiser]) -> None:
+        _check_same_architecture(experts)
+        self.experts = list(experts)
+        self._cache_key: tuple[tuple[int, int], ...] | None = None
+        self._weights: dict[str, Any] | None = None
+
+    def __deepcopy__(self, memo: dict[int, object]) -> StackedDiT:
+        return StackedDiT([copy.deepcopy(m, memo) for m in self.experts])
+
+    @property
+    def n_experts(self) -> int:
+        return len(self.experts)
+
+    def _build(self) -> dict[str, Any]:
+        ex = self.experts
+
+        def lin(get: Any) -> tuple[torch.Tensor, torch.Tensor]:
+            mods = [get(m) for m in ex]
+            return torch.stack([m.weight for m in mods]), torch.stack([m.bias for m in mods])
+
+        n_layers = len(ex[0].blocks)
+        mod_w = torch.cat([torch.stack([m.blocks[i].adaLN_modulation[1].weight for m in ex]) for i in range(n_layers)]
+                          + [torch.stack([m.final_modulation[1].weight for m in ex])], dim=1)
+        mod_b = torch.cat([torch.stack([m.blocks[i].adaLN_modulation[1].bias for m in ex]) for i in range(n_layers)]
+                          + [torch.stack([m.final_modulation[1].bias for m in ex])], dim=1)
+        return {
+            "step1": lin(lambda m: m.step_encoder[1]), "step2": lin(lambda m: m.step_encoder[3]),
+            "cond": lin(lambda m: m.cond_proj) if ex[0].cond_proj is not None else None,
+            "mod": (mod_w, mod_b),
+            "input": lin(lambda m: m.input_proj), "pos": torch.stack([m.pos_emb[0] for m in ex]),
+            "output": lin(lambda m: m.output_proj),
+            "blocks": [
+                {"qkv": lin(lambda m, i=i: m.blocks[i].qkv), "out": lin(lambda m, i=i: m.blocks[i].attn_out),
+                 "mlp1": lin(lambda m, i=i: m.blocks[i].mlp[0]), "mlp2": lin(lambda m, i=i: m.blocks[i].mlp[2])}
+                for i in range(n_layers)
+            ],
+        }
+
+    def weights(self) -> dict[str, Any]:
+        if torch.is_grad_enabled():
+            self._weights, self._cache_key = None, None
+            return self._build()
+        key = tuple((p._version, p.data_ptr()) for m in self.experts for p in m.parameters())
+        if self._weights is None or key != self._cache_key:
+            self._weights, self._cache_key = self._build(), key
+        return self._weights
+
+    def _modulations(self, timesteps: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
+        """timesteps (N,), cond (E, N, G) → (E, N, 6dL + 2d) all adaLN parameters."""
+        w = self.weights()
+        e = self.n_experts
+        sin = self.experts[0].step_encoder[0](timesteps.to(w["pos"].device)).expand(e, -1, -1)
+        c = batched_linear(F.silu(batched_linear(sin, *w["step1"])), *w["step2"])
+        if w["cond"] is not None:
+            if cond is None or cond.shape[0] != e:
+                raise ValueError(f"global_cond must be ({e}, B, {self.experts[0].global_cond_dim})")
+            c = c + batched_linear(cond, *w["cond"])
+        return batched_linear(F.silu(c), *w["mod"])
+
+    def film_table(self, timesteps: torch.Tensor, global_cond: torch.Tensor | None) -> torch.Tensor:
+        """(E, S, B, F) adaLN parameters for steps (S,) and conditioning (E, B, G)."""
+        timesteps = torch.as_tensor(timesteps).reshape(-1)
+        s, e = timesteps.shape[0], self.n_experts
+        b = 1 if global_cond is None else global_cond.shape[1]
+        k = timesteps[:, None].expand(s, b).reshape(-1)
+        cond = None if global_cond is None else global_cond[:, None].expand(e, s, b, global_cond.shape[-1]).reshape(e, s * b, -1)
+        return self._modulations(k, cond).view(e, s, b, -1)
+
+    def film_per_sample(self, timesteps: torch.Tensor, global_cond: torch.Tensor | None) -> torch.Tensor:
+        return self._modulations(torch.as_tensor(timesteps).reshape(-1), global_cond)
+
+    def forward(self, sample: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """One step: sample (E, B, T, D), film (E, B, F) → ε (E, B, T, D)."""
+        w = self.weights()
+        d0 = self.experts[0]
+        e, b, t, _ = sample.shape
+        if e != self.n_experts or tuple(sample.shape[2:]) != (d0.horizon, d0.input_dim):
+            raise ValueError(f"sample must be ({self.n_experts}, B, {d0.horizon}, {d0.input_dim}), got {tuple(sample.shape)}")
+        d = w["pos"].shape[-1]
+        h = d0.blocks[0].n_heads
+        x = batched_linear(sample.reshape(e, b * t, -1), *w["input"]).view(e, b, t, d) + w["pos"][:, None]
+        for i, blk in enumerate(w["blocks"]):
+            m = film[:, :, None, 6 * d * i : 6 * d * (i + 1)]
+            s1, g1, a1, s2, g2, a2 = m.chunk(6, dim=-1)
+            y = F.layer_norm(x, (d,), eps=1e-6) * (1 + g1) + s1
+            q, k, v = batched_linear(y.reshape(e, b * t, d), *blk["qkv"]).view(e, b, t, 3, h, d // h).permute(3, 0, 1, 4, 2, 5).unbind(0)
+            att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(d // h), dim=-1)  # (E, B, h, T, T)
+            o = (att @ v).permute(0, 1, 3, 2, 4).reshape(e, b * t, d)
+            x = x + a1 * batched_linear(o, *blk["out"]).view(e, b, t, d)
+            y = F.layer_norm(x, (d,), eps=1e-6) * (1 + g2) + s2
+            y = F.gelu(batched_linear(y.reshape(e, b * t, d), *blk["mlp1"]), approximate="tanh")
+            x = x + a2 * batched_linear(y, *blk["mlp2"]).view(e, b, t, d)
+        n = len(w["blocks"])
+        shift, scale = film[:, :, None, 6 * d * n :].chunk(2, dim=-1)
+        y = F.layer_norm(x, (d,), eps=1e-6) * (1 + scale) + shift
+        return batched_linear(y.reshape(e, b * t, d), *w["output"]).view(e, b, t, -1)
+
+    def __call__(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None) -> torch.Tensor:
+        k = torch.as_tensor(timestep).reshape(-1)
+        b = sample.shape[1]
+        if k.numel() == 1:
+            k = k.expand(b)
+        if k.numel() != b:
+            raise ValueError(f"timestep must be a scalar or have one entry per sample ({b}), got {k.numel()}")
+        return self.forward(sample, self.film_per_sample(k, global_cond))
+
+
+class VmapExperts:
+    """Generic stacked execution of E same-architecture modules with ``torch.func.vmap``.
+
+    ``__call__(*args)`` takes every tensor argument with a leading expert axis E (pass
+    ``in_dims`` to broadcast some), and returns outputs with that axis.
+    """
+
+    def __init__(self, experts: Sequence[nn.Module]) -> None:
+        _check_same_architecture(experts)
+        self.experts = list(experts)
+        self._base = copy.deepcopy(experts[0]).to("meta")
+        self._cache_key: tuple[tuple[int, int], ...] | None = None
+        self._params: dict[str, torch.Tensor] | None = None
+
+    def __deepcopy__(self, memo: dict[int, object]) -> VmapExperts:
+        return VmapExperts([copy.deepcopy(m, memo) for m in self.experts])
+
+    def params(self) -> dict[str, torch.Tensor]:
+        def build() -> dict[str, torch.Tensor]:
+            names = [n for n, _ in self.experts[0].named_parameters()]
+            per = [dict(m.named_parameters()) for m in self.experts]
+            return {n: torch.stack([p[n] for p in per]) for n in names}
+
+        if torch.is_grad_enabled():
+            return build()
+        key = tuple((p._version, p.data_ptr()) for m in self.experts for p in m.parameters())
+        if self._params is None or key != self._cache_key:
+            self._params, self._cache_key = build(), key
+        return self._params
+
+    def __call__(self, *args: object, in_dims: tuple[int | None, ...] | None = None) -> torch.Tensor:
+        dims = in_dims if in_dims is not None else tuple(0 if isinstance(a, torch.Tensor) else None for a in args)
+
+        def one(params: dict[str, torch.Tensor], *a: object) -> torch.Tensor:
+            return functional_call(self._base, params, a)
+
+        return vmap(one, in_dims=(0, *dims), randomness="different")(self.params(), *args)

@@ -1,0 +1,190 @@
+"""Batched "skinny" linear layer for inference: Y_e = X_e W_eᵀ + b_e with few rows in X.
+
+A frame expert at inference sees one observation window: its layers multiply a weight matrix
+W_e ∈ ℝ^{O×K} by only N = B·T' ≤ 32 input vectors, so the cost is reading W (memory bound:
+69 M fp32 weights per expert and step in the paper config). A general GEMM packs W into panels
+first, which reads and writes it again; this kernel streams each W row once: 4 rows of W
+against 4 input vectors at a time in 16 AVX-512 accumulators, every expert and row block one
+OpenMP task (torch's own OpenMP runtime, so no second thread pool competes for the cores).
+The sum order differs from MKL's, so results agree to float round-off (tests: 1e-4).
+
+The C source is compiled on first use with the system C compiler (``cc -O3 -march=native
+-fopenmp``) into ``$MOF_KERNEL_CACHE`` (default ``~/.cache/mof/kernels``), keyed by a hash of
+source, flags and compiler. Without a compiler, without AVX-512, with autograd on, off the CPU,
+or outside N ≤ `MAX_ROWS`, K ≥ `MIN_REDUCTION`, `batched_linear` uses ``torch.baddbmm`` instead (same math);
+`kernel_available()` says which one runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+
+#: the kernel runs for at most this many input rows and at least this reduction length: measured
+#: on the 2-core CI CPU (1 thread), it reads W at ~2× MKL's rate for N ≤ 8, K ≥ 1024 (e.g. E=4,
+#: N=4, O=1024, K=5120: 4.8 ms vs 11.1 ms), is even at N = 16, and loses for N = 32 or K ≤ 256.
+MAX_ROWS = 16
+MIN_REDUCTION = 512
+
+_SOURCE = r"""
+#include <immintrin.h>
+#include <stddef.h>
+
+/* out[i*4 + j] = <w row i, x row j> for ro <= 4 rows of w and rn <= 4 rows of x (length K). */
+static inline void block4x4(const float* w, const float* x, long K, int ro, int rn, float* out) {
+    __m512 acc[4][4];
+    for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_setzero_ps();
+    long k = 0;
+    for (; k + 16 <= K; k += 16) {
+        __m512 xv[4], wv[4];
+        for (int j = 0; j < 4; j++) xv[j] = j < rn ? _mm512_loadu_ps(x + j * K + k) : _mm512_setzero_ps();
+        for (int i = 0; i < 4; i++) wv[i] = i < ro ? _mm512_loadu_ps(w + i * K + k) : _mm512_setzero_ps();
+        for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_fmadd_ps(wv[i], xv[j], acc[i][j]);
+    }
+    if (k < K) {
+        __mmask16 m = (__mmask16)((1u << (K - k)) - 1u);
+        __m512 xv[4], wv[4];
+        for (int j = 0; j < 4; j++) xv[j] = j < rn ? _mm512_maskz_loadu_ps(m, x + j * K + k) : _mm512_setzero_ps();
+        for (int i = 0; i < 4; i++) wv[i] = i < ro ? _mm512_maskz_loadu_ps(m, w + i * K + k) : _mm512_setzero_ps();
+        for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_fmadd_ps(wv[i], xv[j], acc[i][j]);
+    }
+    for (int i = 0; i < ro; i++) for (int j = 0; j < rn; j++) out[i * 4 + j] = _mm512_reduce_add_ps(acc[i][j]);
+}
+
+/* Y[e, n, o] = bias[e, o] + sum_k X[e, n, k] W[e, o, k];  all contiguous, bias may be NULL. */
+int mof_batched_linear(const float* X, const float* W, const float* bias, float* Y,
+                       long E, long N, long O, long K, int nthreads) {
+    long ob = (O + 3) / 4;
+    #pragma omp parallel for collapse(2) schedule(dynamic, 8) num_threads(nthreads)
+    for (long e = 0; e < E; e++) {
+        for (long b = 0; b < ob; b++) {
+            long o0 = b * 4;
+            int ro = (int)(O - o0 < 4 ? O - o0 : 4);
+            const float* w = W + (e * O + o0) * K;
+            for (long n0 = 0; n0 < N; n0 += 4) {
+                int rn = (int)(N - n0 < 4 ? N - n0 : 4);
+                float out[16];
+                block4x4(w, X + (e * N + n0) * K, K, ro, rn, out);
+                for (int j = 0; j < rn; j++) {
+                    float* y = Y + (e * N + n0 + j) * O + o0;
+                    for (int i = 0; i < ro; i++) y[i] = out[i * 4 + j] + (bias ? bias[e * O + o0 + i] : 0.0f);
+                }
+            }
+        }
+    }
+    return 0;
+}
+"""
+
+_FLAGS = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC"]
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_load_error: str | None = None
+
+
+def _cpu_has_avx512() -> bool:
+    try:
+        return "avx512f" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("MOF_KERNEL_CACHE", Path.home() / ".cache" / "mof" / "kernels"))
+
+
+def _writable_cache_dir() -> Path:
+    """The cache dir, or a per-user temp dir when it cannot be created (read-only home)."""
+    for d in (_cache_dir(), Path(tempfile.gettempdir()) / f"mof-kernels-{os.getuid()}"):
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            if os.access(d, os.W_OK):
+                return d
+        except OSError:
+            continue
+    raise RuntimeError(f"no writable directory for the compiled kernel (tried {_cache_dir()})")
+
+
+def _build() -> ctypes.CDLL:
+    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if cc is None:
+        raise RuntimeError("no C compiler (cc / gcc) on PATH")
+    if not _cpu_has_avx512():
+        raise RuntimeError("the CPU has no AVX-512")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+    key = hashlib.sha256((_SOURCE + " ".join(_FLAGS) + version).encode()).hexdigest()[:16]
+    target = _writable_cache_dir() / f"mof_batched_linear_{key}.so"
+    if not target.exists():
+        with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+            src = Path(tmp) / "kernel.c"
+            src.write_text(_SOURCE)
+            out = Path(tmp) / "kernel.so"
+            proc = subprocess.run([cc, *_FLAGS, str(src), "-o", str(out)], capture_output=True, text=True, check=False)
+            if proc.returncode != 0:
+                raise RuntimeError(f"compiling the kernel failed: {proc.stderr.strip()[:500]}")
+            os.replace(out, target)  # atomic: concurrent builders race harmlessly
+    lib = ctypes.CDLL(str(target))
+    fn = lib.mof_batched_linear
+    fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return lib
+
+
+def _library() -> ctypes.CDLL | None:
+    global _lib, _load_error
+    if _lib is not None or _load_error is not None:
+        return _lib
+    with _lock:
+        if _lib is None and _load_error is None:
+            if os.environ.get("MOF_DISABLE_KERNEL"):
+                _load_error = "disabled by MOF_DISABLE_KERNEL"
+            else:
+                try:
+                    _lib = _build()
+                except (RuntimeError, OSError) as exc:
+                    _load_error = str(exc)
+    return _lib
+
+
+def kernel_available() -> tuple[bool, str]:
+    """(True, "avx512 kernel") or (False, why not): what `batched_linear` runs without autograd."""
+    lib = _library()
+    return (True, "avx512 kernel") if lib is not None else (False, _load_error or "unknown")
+
+
+def batched_linear_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """Reference: Y_e = X_e W_eᵀ + b_e; x (E, N, K), weight (E, O, K), bias (E, O)."""
+    if bias is None:
+        return torch.bmm(x, weight.transpose(1, 2))
+    return torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
+
+
+def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """Y (E, N, O) = X (E, N, K) W (E, O, K)ᵀ + b (E, O), with the streaming kernel when it applies."""
+    e, n, k = x.shape
+    if weight.shape[0] != e or weight.shape[2] != k or (bias is not None and bias.shape != weight.shape[:2]):
+        raise ValueError(f"batched_linear: x {tuple(x.shape)}, weight {tuple(weight.shape)}, bias "
+                         f"{None if bias is None else tuple(bias.shape)} do not fit")
+    use_kernel = (
+        n <= MAX_ROWS and k >= MIN_REDUCTION and x.device.type == "cpu" and x.dtype == torch.float32 and weight.dtype == torch.float32
+        and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
+    )
+    lib = _library() if use_kernel else None
+    if lib is None:
+        return batched_linear_torch(x, weight, bias)
+    x = x.contiguous()
+    weight = weight.contiguous()
+    if bias is not None:
+        bias = bias.contiguous()
+    y = torch.empty((e, n, weight.shape[1]), dtype=torch.float32)
+    lib.mof_batched_linear(x.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
+                           e, n, weight.shape[1], k, torch.get_num_threads())
+    return y

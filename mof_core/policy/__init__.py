@@ -1,0 +1,52 @@
+"""MoF policies and baselines: `build_policy(config)`, `PolicyConfig`, presets, `load_policy`.
+
+    policy = build_policy(preset("small"))
+    policy.set_normalizer(normalizer)
+    losses = policy.compute_loss(batch)        # {loss, loss_mix, loss_aux}
+    out = policy.predict_action(obs)           # PolicyOutput
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from mof_core.policy.config import (
+    PRESETS,
+    VARIANTS,
+    CameraConfig,
+    DiTConfig,
+    PointCloudConfig,
+    PolicyConfig,
+    SchedulerConfig,
+    UnetConfig,
+    VisionConfig,
+    preset,
+    with_variant,
+)
+from mof_core.policy.outputs import PolicyOutput
+
+
+def build_policy(config: PolicyConfig | dict[str, Any]) -> Any:
+    """The policy a config describes (MoF, single-frame DP, same-frame ensemble, or MoE-DP)."""
+    from mof_core.policy.baselines import MoEDPPolicy
+    from mof_core.policy.mof import MoFPolicy
+
+    if isinstance(config, dict):
+        config = PolicyConfig.from_dict(config)
+    if not isinstance(config, PolicyConfig):
+        raise ValueError(f"build_policy needs a PolicyConfig or its dict, got {type(config).__name__}")
+    return MoEDPPolicy(config) if config.method == "moe_dp" else MoFPolicy(config)
+
+
+def load_policy(path: str | Path, device: str = "cpu") -> Any:
+    """A trained policy from a checkpoint (EMA weights, normalizer set): see mof_core.train.checkpoint."""
+    from mof_core.train.checkpoint import load_policy as _load
+
+    return _load(path, device)
+
+
+__all__ = [
+    "PRESETS", "VARIANTS", "CameraConfig", "DiTConfig", "PointCloudConfig", "PolicyConfig", "PolicyOutput",
+    "SchedulerConfig", "UnetConfig", "VisionConfig", "build_policy", "load_policy", "preset", "with_variant",
+]

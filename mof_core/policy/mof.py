@@ -1,0 +1,281 @@
+"""The Mixture of Frames policy (Sec. 3.2-3.3, App. B): frame experts fused at every DDIM step.
+
+State. The scheduler state x_c lives in the *normalized canonical frame* (`FrameNormalizer`).
+For a window of observations the transforms ᵐT_c of every expert are built from the newest
+step's EE poses (`stack_expert_transforms`), and `NormalizedFrameOps` gives the exact maps
+
+    x̃_m = N_m ∘ ᵐ𝒯_c ∘ N_c⁻¹ (x̃_c)       (affine),     ε̃_c = ᶜ𝐓_m ε̃_m   (linear)
+
+between normalized canonical and expert frames. Per step (eq. 1)
+
+    ε̂_c = Σ_m w_m · ᶜ𝐓_m( ε_m(x̃_m, o_m; k) ),     w = router(c, k) | 1/E,
+
+where o_m is the expert's conditioning (shared visual features, proprioception in its frame).
+
+Loss (eq. 2 and App. B.3), with x̃_c = normalized canonical clean chunk, ε_c ~ N(0, I), k ~ U:
+
+    L_mix = ‖ε_c − ε̂_c‖² (mean),   L_aux = Σ_m ‖ᵐ𝐓_c ε_c − ε_m(ᵐ𝒯_c x_k, o_m; k)‖² (mean each),
+    L = L_mix + λ_aux L_aux.
+
+Ablation ``ortho_projection``: before the frame change, the rotation columns of the noisy state
+are projected onto SO(3) for every expert whose frame differs from the canonical one (the
+canonical expert needs no frame change and sees the state as it is).
+
+Experts run either stacked (`mof_core.models.batched`: one computation for all experts of a
+step, FiLM / adaLN modulations for all steps of a chunk at once) or as the reference loop; both
+give the same result.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mof_core.action_space import ActionLayout
+from mof_core.diffusion import fused_sample, inference_timesteps, make_scheduler, sample_training_noise
+from mof_core.frames import (
+    frame_transforms,
+    invert_transforms,
+    project_rotation_columns,
+    stack_expert_transforms,
+    transform_state,
+)
+from mof_core.models.batched import StackedDiT, StackedUnet1D, loop_unet
+from mof_core.models.dit import DiTDenoiser
+from mof_core.models.obs_encoder import ObservationEncoder
+from mof_core.models.router import FrameRouter, uniform_weights
+from mof_core.models.unet1d import ConditionalUnet1D
+from mof_core.normalizer import ExpertFramePlan, FrameNormalizer, NormalizedFrameOps
+from mof_core.policy.config import PolicyConfig
+from mof_core.policy.outputs import PolicyOutput
+
+EXECUTIONS = ("batched", "loop")
+
+
+def unique_expert_names(frames: tuple[str, ...]) -> tuple[str, ...]:
+    """Frame names, numbered (``base_rel#0`` …) where a frame repeats (same-frame ensemble)."""
+    if len(set(frames)) == len(frames):
+        return frames
+    return tuple(f"{f}#{i}" for i, f in enumerate(frames))
+
+
+class MoFPolicy(nn.Module):
+    """MoF (router or uniform weights) and, with one expert, single-frame Diffusion Policy."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.layout: ActionLayout = config.action_layout
+        self.frames: tuple[str, ...] = config.experts
+        self.canonical = config.canonical
+        self.obs_encoder = ObservationEncoder(config)
+        cond_dim = self.obs_encoder.cond_dim
+        self.denoisers = nn.ModuleList([self._make_denoiser(cond_dim) for _ in self.frames])
+        self.router: FrameRouter | None = None
+        if config.method == "mof" and config.weighting == "router":
+            step_dim = config.unet.step_embed_dim if config.denoiser == "unet" else config.dit.step_embed_dim
+            self.router = FrameRouter(cond_dim, len(self.frames), config.router_hidden, config.router_layers, step_dim)
+        self.scheduler = make_scheduler(config.scheduler)
+        self._normalizer: FrameNormalizer | None = None
+        self._ops: NormalizedFrameOps | None = None
+        self._stacked: StackedUnet1D | StackedDiT | None = None
+
+    def _make_denoiser(self, cond_dim: int) -> nn.Module:
+        c, d = self.config, self.layout.dim
+        if c.denoiser == "unet":
+            u = c.unet
+            return ConditionalUnet1D(d, cond_dim, u.step_embed_dim, u.down_dims, u.kernel_size, u.n_groups, u.cond_predict_scale)
+        t = c.dit
+        return DiTDenoiser(d, cond_dim, c.horizon, t.d_model, t.n_layers, t.n_heads, t.mlp_ratio, t.step_embed_dim)
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def expert_names(self) -> tuple[str, ...]:
+        return unique_expert_names(self.frames)
+
+    @property
+    def mode(self) -> str:
+        return self.config.weighting
+
+    @property
+    def normalizer(self) -> FrameNormalizer | None:
+        return self._normalizer
+
+    def set_normalizer(self, normalizer: FrameNormalizer) -> None:
+        """Use `normalizer` (fitted in at least ``config.frames_needed``); checked against the layout."""
+        if not isinstance(normalizer, FrameNormalizer):
+            raise ValueError(f"set_normalizer needs a FrameNormalizer, got {type(normalizer).__name__}")
+        if normalizer.layout != self.layout:
+            raise ValueError(f"normalizer layout {normalizer.layout.channel_names} differs from the policy's {self.layout.channel_names}")
+        missing = [f for f in self.config.frames_needed if f not in normalizer.frames]
+        if missing:
+            raise ValueError(f"normalizer lacks frames {missing} (fitted: {list(normalizer.frames)}; policy needs {list(self.config.frames_needed)})")
+        self._normalizer = normalizer
+        self._ops = NormalizedFrameOps(normalizer, self.canonical)
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Parameters of the observation encoder, of one expert, of all experts and in total."""
+        def n(m: nn.Module | None) -> int:
+            return 0 if m is None else sum(p.numel() for p in m.parameters())
+
+        return {"obs_encoder": n(self.obs_encoder), "per_expert": n(self.denoisers[0]), "experts": n(self.denoisers),
+                "router": n(self.router), "total": n(self)}
+
+    # ------------------------------------------------------------------ pieces
+    def _require_ops(self) -> NormalizedFrameOps:
+        if self._ops is None:
+            raise ValueError("the policy has no normalizer: call policy.set_normalizer(normalizer) first")
+        return self._ops
+
+    def _frames_of(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(ᵐT_c stacked (E, B, n, 4, 4), ᶜT_b (B, n, 4, 4)) at the newest observation step."""
+        ee_l = obs["ee_left"][:, -1].to(torch.float32)
+        ee_r = obs["ee_right"][:, -1].to(torch.float32)
+        T_experts = stack_expert_transforms(self.canonical, self.frames, ee_l, ee_r, self.layout)
+        T_canonical = frame_transforms(self.canonical, ee_l, ee_r, self.layout, validate=False)
+        return T_experts, T_canonical
+
+    def conditioning(
+        self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """(per-expert conditioning (E, B, G), router conditioning (B, G) or None, reported
+        weights (B, K) or None). MoE-DP overrides this."""
+        need_router = self.router is not None
+        frames = (*self.frames, self.canonical) if need_router and self.canonical not in self.frames else self.frames
+        cond = self.obs_encoder.conditioning(obs, frames, generator)
+        if not need_router:
+            return cond, None, None
+        return cond[: len(self.frames)], cond[list(frames).index(self.canonical)], None
+
+    def _weights(self, router_cond: torch.Tensor | None, k: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        b = like.shape[0]
+        if self.router is not None:
+            assert router_cond is not None
+            return self.router(router_cond, k)
+        return uniform_weights(b, len(self.frames), like)
+
+    def _expert_inputs(self, x: torch.Tensor, plan: ExpertFramePlan) -> torch.Tensor:
+        """x̃_c (B, H, D) → every expert's normalized input (E, B, H, D)."""
+        x_m = plan.states_to_experts(x)
+        if self.config.ortho_projection:
+            projected = plan.states_to_experts(project_rotation_columns(x, self.layout))
+            moved = torch.tensor([f != self.canonical for f in self.frames], device=x.device)[:, None, None, None]
+            x_m = torch.where(moved, projected, x_m)
+        return x_m
+
+    def _executor(self) -> StackedUnet1D | StackedDiT:
+        if self._stacked is None or self._stacked.experts != list(self.denoisers):
+            experts = list(self.denoisers)
+            self._stacked = StackedUnet1D(experts) if self.config.denoiser == "unet" else StackedDiT(experts)  # type: ignore[arg-type]
+        return self._stacked
+
+    def expert_predictions(
+        self, x_m: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, execution: str | None = None
+    ) -> torch.Tensor:
+        """ε_m (E, B, H, D) for inputs (E, B, H, D), steps k (scalar or (B,)), cond (E, B, G)."""
+        execution = execution or ("batched" if self.config.batched_experts else "loop")
+        if execution not in EXECUTIONS:
+            raise ValueError(f"execution must be one of {EXECUTIONS}, got {execution!r}")
+        if execution == "loop" or len(self.frames) == 1:
+            return loop_unet(list(self.denoisers), x_m, k, cond)
+        return self._executor()(x_m, k, cond)
+
+    # ------------------------------------------------------------------ training
+    def _check_action(self, action: Any, batch: int) -> torch.Tensor:
+        shape = (batch, self.config.horizon, self.layout.dim)
+        if not isinstance(action, torch.Tensor) or tuple(action.shape) != shape:
+            got = tuple(action.shape) if isinstance(action, torch.Tensor) else type(action).__name__
+            raise ValueError(f"batch['action'] must be a tensor of shape {shape}, got {got}")
+        action = action.to(torch.float32)
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("batch['action'] contains NaN or inf")
+        return action
+
+    def compute_loss(
+        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: str = "loop"
+    ) -> dict[str, torch.Tensor]:
+        """{loss, loss_mix, loss_aux} for a batch of observation windows and raw base-frame chunks.
+
+        Training runs the experts as the loop by default: with a training batch the products are
+        no longer skinny, and on this CPU the loop's forward + backward measured faster (small
+        preset, batch 64: 0.52 s vs 0.66 s per step) than stacking the weights every step."""
+        ops = self._require_ops()
+        if "action" not in batch:
+            raise ValueError("batch has no 'action'")
+        obs = {k: batch[k] for k in self.config.obs_keys if k in batch}
+        cond, router_cond, _ = self.conditioning(obs, generator)  # validates obs
+        action = self._check_action(batch["action"], cond.shape[1])
+        T_experts, T_canonical = self._frames_of(obs)
+        plan = ops.plan(T_experts, self.frames)
+        x0 = self._normalizer.normalize(transform_state(action, T_canonical, self.layout, validate=False), self.canonical, validate=False)  # type: ignore[union-attr]
+        x_k, eps, k = sample_training_noise(self.scheduler, x0, generator)
+        x_m = self._expert_inputs(x_k, plan)
+        eps_m = self.expert_predictions(x_m, k, cond, execution)
+        eps_c = plan.noises_to_canonical(eps_m)
+        w = self._weights(router_cond, k, x0)
+        fused = torch.einsum("be,ebhd->bhd", w, eps_c)
+        loss_mix = F.mse_loss(fused, eps)
+        if self.config.lambda_aux > 0:
+            target_m = plan.noises_to_experts(eps)
+            loss_aux = ((eps_m - target_m) ** 2).mean(dim=(1, 2, 3)).sum()
+        else:
+            loss_aux = torch.zeros((), device=x0.device)
+        return {"loss": loss_mix + self.config.lambda_aux * loss_aux, "loss_mix": loss_mix, "loss_aux": loss_aux}
+
+    # ------------------------------------------------------------------ inference
+    def predict_action(
+        self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: str | None = None
+    ) -> PolicyOutput:
+        """Sample one action chunk per observation window (see `PolicyOutput`).
+
+        Inference preprocessing (centre crops, strided point sampling) is used whatever the
+        module's train/eval mode; `generator` seeds the initial noise."""
+        ops = self._require_ops()
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                return self._predict(obs, ops, generator, execution)
+        finally:
+            self.train(was_training)
+
+    def _predict(
+        self, obs: Mapping[str, torch.Tensor], ops: NormalizedFrameOps, generator: torch.Generator | None, execution: str | None
+    ) -> PolicyOutput:
+        cond, router_cond, reported = self.conditioning(obs)
+        b = cond.shape[1]
+        T_experts, T_canonical = self._frames_of(obs)
+        plan = ops.plan(T_experts, self.frames)
+        n_steps = self.config.scheduler.num_inference_steps
+        timesteps = inference_timesteps(self.scheduler, n_steps, cond.device)
+        execution = execution or ("batched" if self.config.batched_experts else "loop")
+        ex = self._executor() if execution == "batched" and len(self.frames) > 1 else None
+        film = ex.film_table(timesteps, cond) if ex is not None else None
+        like = cond[0]
+
+        def predictor(x: torch.Tensor, i: int, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            x_m = self._expert_inputs(x, plan)
+            if film is not None:
+                assert ex is not None
+                eps_m = ex.forward(x_m, film[:, i])
+            else:
+                eps_m = self.expert_predictions(x_m, k, cond, execution)
+            eps_c = plan.noises_to_canonical(eps_m)
+            w = self._weights(router_cond, k, like)
+            return torch.einsum("be,ebhd->bhd", w, eps_c), w
+
+        result = fused_sample(self.scheduler, predictor, (b, self.config.horizon, self.layout.dim), n_steps,
+                              generator=generator, device=cond.device, timesteps=timesteps)
+        x = self._normalizer.unnormalize(result.x0, self.canonical, validate=False)  # type: ignore[union-attr]
+        actions = transform_state(x, invert_transforms(T_canonical), self.layout, validate=False)
+        weights = result.weights if reported is None else reported[:, None].expand(b, n_steps, reported.shape[-1])
+        return PolicyOutput(actions=actions, router_weights=weights.contiguous(), expert_names=self.reported_names, mode=self.mode)
+
+    @property
+    def reported_names(self) -> tuple[str, ...]:
+        """Names of the columns of PolicyOutput.router_weights."""
+        return self.expert_names

@@ -1,0 +1,206 @@
+"""Stacked-expert execution equals the per-expert loop (fp32, ≤ 1e-4), with and without autograd."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from mof_core.models import skinny_gemm
+from mof_core.models.batched import StackedUnet1D, VmapExperts, _ConvTranspose, loop_unet
+from mof_core.models.dit import DiTDenoiser
+from mof_core.models.unet1d import ConditionalUnet1D
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():  # type: ignore[no-untyped-def]
+    """Tiny models: one intra-op thread (no OpenMP barrier waits on the shared 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def experts(n: int = 4, seed: int = 0, **kw: object) -> list[ConditionalUnet1D]:
+    torch.manual_seed(seed)
+    args: dict[str, object] = {"input_dim": 20, "global_cond_dim": 24, "diffusion_step_embed_dim": 16,
+                               "down_dims": (16, 32, 64), "kernel_size": 5, "n_groups": 8}
+    args.update(kw)
+    nets = [ConditionalUnet1D(**args) for _ in range(n)]  # type: ignore[arg-type]
+    with torch.no_grad():  # GroupNorm affine and biases away from their (1, 0) init: every term matters
+        for net in nets:
+            for p in net.parameters():
+                p.add_(torch.randn_like(p) * 0.1)
+    return nets
+
+
+@pytest.mark.parametrize(("batch", "kernel_size"), [(1, 5), (3, 3)])
+def test_stacked_equals_loop(batch: int, kernel_size: int) -> None:
+    nets = experts(kernel_size=kernel_size)
+    stacked = StackedUnet1D(nets)
+    x = torch.randn(4, batch, 16, 20)
+    c = torch.randn(4, batch, 24)
+    with torch.no_grad():
+        for k in (0, 17, torch.arange(batch) * 5 + 1):
+            ref = loop_unet(nets, x, k, c)
+            out = stacked(x, k, c)
+            assert ref.abs().max() > 0.1
+            assert (out - ref).abs().max() <= 1e-4
+
+
+def test_film_table_matches_per_step_film() -> None:
+    nets = experts(3)
+    stacked = StackedUnet1D(nets)
+    c = torch.randn(3, 2, 24)
+    steps = torch.tensor([19, 12, 6, 0])
+    with torch.no_grad():
+        table = stacked.film_table(steps, c)  # (E, S, B, F)
+        x = torch.randn(3, 2, 8, 20)
+        for i, k in enumerate(steps):
+            assert torch.allclose(table[:, i], stacked.film_per_sample(k.expand(2), c), atol=1e-5)
+            assert (stacked.forward(x, table[:, i]) - loop_unet(nets, x, k, c)).abs().max() <= 1e-4
+
+
+def test_cached_weights_follow_parameter_updates() -> None:
+    nets = experts(2)
+    stacked = StackedUnet1D(nets)
+    x, c = torch.randn(2, 1, 8, 20), torch.randn(2, 1, 24)
+    with torch.no_grad():
+        before = stacked(x, 3, c)
+        opt = torch.optim.SGD([p for n in nets for p in n.parameters()], lr=0.5)
+    loss = loop_unet(nets, x, 3, c).square().mean()
+    loss.backward()
+    opt.step()  # in-place update: the stacked cache must notice
+    with torch.no_grad():
+        after = stacked(x, 3, c)
+        assert (after - before).abs().max() > 1e-3
+        assert (after - loop_unet(nets, x, 3, c)).abs().max() <= 1e-4
+        nets[1].load_state_dict(nets[0].state_dict())
+        again = stacked(x, 3, c)
+        assert (again - loop_unet(nets, x, 3, c)).abs().max() <= 1e-4
+
+
+def test_gradients_equal_the_loop_gradients() -> None:
+    nets = experts(3)
+    stacked = StackedUnet1D(nets)
+    x, c = torch.randn(3, 2, 8, 20), torch.randn(3, 2, 24, requires_grad=True)
+    k = torch.tensor([4, 11])
+    target = torch.randn(3, 2, 8, 20)
+    ((loop_unet(nets, x, k, c) - target) ** 2).mean().backward()
+    ref = [p.grad.clone() for n in nets for p in n.parameters()]  # type: ignore[union-attr]
+    ref_c = c.grad.clone()  # type: ignore[union-attr]
+    for n in nets:
+        n.zero_grad()
+    c.grad = None
+    ((stacked(x, k, c) - target) ** 2).mean().backward()
+    got = [p.grad for n in nets for p in n.parameters()]
+    assert all(g is not None for g in got)
+    assert max(float((a - b).abs().max()) for a, b in zip(ref, got)) <= 1e-4  # type: ignore[operator]
+    assert (ref_c - c.grad).abs().max() <= 1e-5  # type: ignore[operator]
+
+
+def test_conv_transpose_overlap_add_equals_torch() -> None:
+    torch.manual_seed(1)
+    convs = [nn.ConvTranspose1d(8, 6, 4, 2, 1) for _ in range(2)]
+    x = torch.randn(2, 3, 5, 8)  # (E, B, T, C)
+    with torch.no_grad():
+        out = _ConvTranspose(convs)(x)
+        for e in range(2):
+            ref = convs[e](x[e].transpose(1, 2)).transpose(1, 2)
+            assert (out[e] - ref).abs().max() <= 1e-5
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (3, 5, 7, 519), (2, 4, 1027, 515), (4, 16, 33, 1024), (2, 13, 5, 700), (2, 60, 8, 16)])
+def test_batched_linear_kernel_equals_torch(shape: tuple[int, int, int, int], monkeypatch: pytest.MonkeyPatch) -> None:
+    e, n, o, k = shape
+    # every shape through the kernel (row / column / K remainders), not only those it is picked for
+    monkeypatch.setattr(skinny_gemm, "MIN_REDUCTION", 1)
+    monkeypatch.setattr(skinny_gemm, "MAX_ROWS", 64)
+    g = torch.Generator().manual_seed(0)
+    x, w, b = torch.randn(e, n, k, generator=g), torch.randn(e, o, k, generator=g), torch.randn(e, o, generator=g)
+    with torch.no_grad():
+        ref = skinny_gemm.batched_linear_torch(x, w, b)
+        out = skinny_gemm.batched_linear(x, w, b)
+        assert out.shape == (e, n, o)
+        scale = float(ref.abs().max()) + 1.0
+        assert (out - ref).abs().max() <= 1e-5 * scale
+        assert (skinny_gemm.batched_linear(x, w, None) - skinny_gemm.batched_linear_torch(x, w, None)).abs().max() <= 1e-5 * scale
+    with pytest.raises(ValueError, match="do not fit"):
+        skinny_gemm.batched_linear(x, w[:, :, :-1] if k > 1 else torch.randn(e, o, 2), b)
+
+
+def test_kernel_is_built_on_this_machine() -> None:
+    # the CI machine has a C compiler and AVX-512: the fast path must actually run there
+    available, why = skinny_gemm.kernel_available()
+    if not skinny_gemm._cpu_has_avx512():
+        pytest.skip("no AVX-512 on this CPU: the torch path is used (" + why + ")")
+    assert available, why
+
+
+def test_vmap_experts_equal_loop_for_dit() -> None:
+    torch.manual_seed(0)
+    nets = [DiTDenoiser(20, 10, horizon=8, d_model=32, n_layers=2, n_heads=4) for _ in range(3)]
+    with torch.no_grad():  # adaLN-Zero starts at ε̂ = 0: move off it
+        for n in nets:
+            for p in n.parameters():
+                p.add_(torch.randn_like(p) * 0.1)
+    ex = VmapExperts(nets)
+    x, c = torch.randn(3, 2, 8, 20), torch.randn(3, 2, 10)
+    k = torch.tensor([3, 8])
+    with torch.no_grad():
+        ref = loop_unet(nets, x, k, c)
+        out = ex(x, k, c, in_dims=(0, None, 0))
+    assert ref.abs().max() > 0.1
+    assert (out - ref).abs().max() <= 1e-4
+    out = ex(x, k, c, in_dims=(0, None, 0))  # with autograd: gradients reach every expert
+    out.square().mean().backward()
+    assert all(n.output_proj.weight.grad is not None and n.output_proj.weight.grad.abs().sum() > 0 for n in nets)
+
+
+def test_experts_must_share_an_architecture() -> None:
+    a = experts(1)[0]
+    b = experts(1, down_dims=(16, 32, 128))[0]
+    with pytest.raises(ValueError, match="same architecture"):
+        StackedUnet1D([a, b])
+    with pytest.raises(ValueError, match="global_cond"):
+        StackedUnet1D([a, a])(torch.randn(2, 1, 8, 20), 0, torch.randn(2, 1, 23))
+
+
+def test_policy_benchmark_command_reports_both_paths(capsys: pytest.CaptureFixture[str]) -> None:
+    # the benchmark's figures are not asserted (benchmarks are not tests); its report must be
+    # complete and its two MoF paths must agree
+    import json
+
+    from mof_core.cli import main
+
+    assert main(["bench", "policy", "--config", "tiny", "--repeats", "1", "--warmup", "0", "--threads", "1", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    tiny = report["configs"]["tiny"]
+    for path in ("naive_loop", "batched", "dp_single"):
+        assert set(tiny[path]) >= {"median_ms", "p90_ms"} and tiny[path]["median_ms"] > 0
+    assert tiny["max_abs_diff_actions"] <= 1e-4 and tiny["parameters"]["per_expert"] > 0
+    assert tiny["experts"] == ["base_rel", "left", "right", "rel_traj"] and "ratio_batched_over_naive" in tiny
+
+
+def test_stacked_dit_equals_loop_with_and_without_autograd() -> None:
+    from mof_core.models.batched import StackedDiT
+
+    torch.manual_seed(0)
+    nets = [DiTDenoiser(23, 10, horizon=8, d_model=32, n_layers=2, n_heads=4) for _ in range(3)]
+    with torch.no_grad():
+        for n in nets:
+            for p in n.parameters():
+                p.add_(torch.randn_like(p) * 0.1)
+    stacked = StackedDiT(nets)
+    x, c = torch.randn(3, 2, 8, 23), torch.randn(3, 2, 10)
+    steps = torch.tensor([30, 12, 0])
+    with torch.no_grad():
+        table = stacked.film_table(steps, c)
+        for i, k in enumerate(steps):
+            ref = loop_unet(nets, x, k, c)
+            assert ref.abs().max() > 0.1
+            assert (stacked.forward(x, table[:, i]) - ref).abs().max() <= 1e-4
+        assert (stacked(x, torch.tensor([3, 40]), c) - loop_unet(nets, x, torch.tensor([3, 40]), c)).abs().max() <= 1e-4
+    out = stacked(x, torch.tensor([3, 40]), c)
+    out.square().mean().backward()
+    assert all(n.blocks[1].mlp[2].weight.grad is not None and n.blocks[1].mlp[2].weight.grad.abs().sum() > 0 for n in nets)

@@ -1,0 +1,301 @@
+"""The MoF policy: API contract, loss decomposition, exact equivalences and equivariance, training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mof_core.action_space import ActionLayout
+from mof_core.frames import transform_state
+from mof_core.policy import PolicyConfig, PolicyOutput, build_policy, preset
+from mof_core.policy.config import PRESETS, VARIANTS, with_variant
+from mof_core.rotation import col6_to_matrix
+from tests.core.policy_helpers import fit_normalizer, make_batch, obs_of, random_poses
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():  # type: ignore[no-untyped-def]
+    """Tiny models: one intra-op thread (no OpenMP barrier waits on the shared 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def perturb_(policy: torch.nn.Module, std: float = 0.05, seed: int = 0) -> torch.nn.Module:
+    """Move every weight off its initialization (zero-initialised router heads would make two
+    execution paths agree trivially)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * std)
+    return policy
+
+
+def ready(config: PolicyConfig, seed: int = 0) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    policy = build_policy(config)
+    policy.set_normalizer(fit_normalizer(config))
+    return policy
+
+
+def test_api_shapes_modes_and_loss_decomposition() -> None:
+    cfg = preset("tiny")
+    policy = ready(cfg)
+    batch = make_batch(cfg, 6)
+    with torch.no_grad():
+        losses = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    assert set(losses) == {"loss", "loss_mix", "loss_aux"}
+    assert torch.allclose(losses["loss"], losses["loss_mix"] + cfg.lambda_aux * losses["loss_aux"])
+    assert float(losses["loss_aux"]) > 0
+    out = policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(0))
+    assert isinstance(out, PolicyOutput)
+    assert out.actions.shape == (6, cfg.horizon, 20) and out.actions.dtype == torch.float32
+    assert out.router_weights.shape == (6, cfg.scheduler.num_inference_steps, 4)
+    assert torch.allclose(out.router_weights.sum(-1), torch.ones(6, cfg.scheduler.num_inference_steps), atol=1e-6)
+    assert out.expert_names == ("base_rel", "left", "right", "rel_traj") and out.mode == "router"
+    assert policy.expert_names == out.expert_names and policy.layout == ActionLayout.bimanual()
+    assert policy.config.obs_keys == ("ee_left", "ee_right", "gripper", "base_pose")
+    # a fresh router is uniform (zero-initialised head) and the ensemble is uniform by definition
+    assert torch.allclose(out.router_weights, torch.full_like(out.router_weights, 0.25))
+    ens = ready(with_variant(cfg, "mof_ensemble"))
+    assert ens.predict_action(obs_of(batch)).mode == "uniform"
+    # the same seed gives the same chunk; the chunk is finite and the grippers stay readable
+    again = policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out.actions, again.actions) and bool(torch.isfinite(out.actions).all())
+
+
+def test_no_aux_and_float64_observations() -> None:
+    cfg = with_variant(preset("tiny"), "no_aux")
+    policy = ready(cfg)
+    batch = make_batch(cfg, 4, dtype=torch.float64)  # the policy runner hands float64 proprioception
+    with torch.no_grad():
+        losses = policy.compute_loss(batch)
+    assert float(losses["loss_aux"]) == 0.0 and torch.equal(losses["loss"], losses["loss_mix"])
+    assert policy.predict_action(obs_of(batch)).actions.dtype == torch.float32
+
+
+@pytest.mark.parametrize("variant", [None, "mof_ensemble", "ortho_proj", "canonical_left", "same_frame_ensemble"])
+def test_batched_experts_equal_the_loop(variant: str | None) -> None:
+    cfg = preset("tiny", variant)
+    policy = perturb_(ready(cfg))
+    batch = make_batch(cfg, 3, seed=4)
+    outs = {ex: policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(2), execution=ex)
+            for ex in ("loop", "batched")}
+    assert outs["loop"].actions.abs().max() > 0.1
+    assert (outs["loop"].actions - outs["batched"].actions).abs().max() <= 1e-4
+    assert (outs["loop"].router_weights - outs["batched"].router_weights).abs().max() <= 1e-5
+    if variant is None:  # a perturbed router is not uniform and changes over the steps
+        w = outs["batched"].router_weights
+        assert (w - 0.25).abs().max() > 1e-3 and (w[:, 0] - w[:, -1]).abs().max() > 1e-5
+    losses = {}
+    for ex in ("loop", "batched"):
+        with torch.no_grad():
+            losses[ex] = policy.compute_loss(batch, generator=torch.Generator().manual_seed(3), execution=ex)
+    for k in ("loss_mix", "loss_aux"):
+        assert abs(float(losses["loop"][k]) - float(losses["batched"][k])) <= 1e-4 * (1 + abs(float(losses["loop"][k])))
+
+
+def _rigid(seed: int) -> torch.Tensor:
+    return torch.tensor(random_poses(np.random.default_rng(seed), 1, spread=1.0, centre=(0.3, -0.2, 0.1))[0], dtype=torch.float32)
+
+
+def test_ee_attached_experts_are_equivariant_to_moving_the_whole_scene() -> None:
+    # With experts whose frames ride on the end-effectors (left, right, rel_traj with left-frame
+    # proprioception) and a left canonical frame, everything an expert sees is invariant when the
+    # whole scene moves by a rigid G in the base frame; the chunk in the base frame must then move
+    # by exactly G: a(G·obs) = 𝒯_G(a(obs)) for the same noise.
+    cfg = preset("tiny").replace(experts=("left", "right", "rel_traj"), canonical="left",
+                                 lowdim_keys=("ee_left", "ee_right", "gripper"), proprio_frame_override={"rel_traj": "left"})
+    policy = perturb_(ready(cfg))
+    batch = make_batch(cfg, 2, seed=7)
+    obs = obs_of(batch)
+    G = _rigid(11)
+    moved = dict(obs)
+    moved["ee_left"] = G @ obs["ee_left"]
+    moved["ee_right"] = G @ obs["ee_right"]
+    a = policy.predict_action(obs, generator=torch.Generator().manual_seed(5)).actions
+    b = policy.predict_action(moved, generator=torch.Generator().manual_seed(5)).actions
+    expected = transform_state(a, G.expand(2, 2, 4, 4), policy.layout)
+    assert (b - expected).abs().max() < 2e-4
+    assert (b - a).abs().max() > 0.1  # G really moved the scene
+    # a base-frame expert is not invariant: the same test must fail for it (the test can fail)
+    base_cfg = cfg.replace(experts=("base", "left"), canonical="base", proprio_frame_override={})
+    base_policy = perturb_(ready(base_cfg))
+    a = base_policy.predict_action(obs, generator=torch.Generator().manual_seed(5)).actions
+    b = base_policy.predict_action(moved, generator=torch.Generator().manual_seed(5)).actions
+    assert (b - transform_state(a, G.expand(2, 2, 4, 4), base_policy.layout)).abs().max() > 1e-2
+
+
+def test_ortho_projection_feeds_orthonormal_columns_to_moved_experts_only() -> None:
+    cfg = preset("tiny", "ortho_proj").replace(batched_experts=False)
+    policy = perturb_(ready(cfg))
+    seen: dict[int, list[torch.Tensor]] = {0: [], 1: [], 2: [], 3: []}
+    hooks = [d.register_forward_pre_hook(lambda m, args, i=i: seen[i].append(args[0].detach().clone()))
+             for i, d in enumerate(policy.denoisers)]
+    try:
+        policy.predict_action(obs_of(make_batch(cfg, 1)))
+    finally:
+        for h in hooks:
+            h.remove()
+    layout = policy.layout
+
+    def orth_error(x: torch.Tensor) -> float:
+        errs = []
+        for arm in layout.arms:
+            c = torch.cat([x[..., arm.rot_col1], x[..., arm.rot_col2]], dim=-1)
+            R = col6_to_matrix(c)
+            errs.append(float((torch.cat([R[..., 0], R[..., 1]], dim=-1) - c).abs().max()))
+        return max(errs)
+
+    # experts 1..3 (left, right, rel_traj) get projected states at every step; expert 0 is the
+    # canonical base_rel one and sees the raw noisy state, which is far from orthonormal early on
+    assert all(orth_error(x) < 1e-4 for i in (1, 2, 3) for x in seen[i])
+    assert orth_error(seen[0][0]) > 0.1
+
+
+def test_visual_features_are_shared_and_proprioception_is_per_expert() -> None:
+    cfg = preset("tiny").replace(vision={"cameras": [{"name": "head", "crop": [76, 76]}], "feature_dim": 8})
+    policy = ready(cfg).eval()
+    batch = make_batch(cfg, 2)
+    cond, router_cond, _ = policy.conditioning(obs_of(batch))
+    e, b, _ = cond.shape
+    per_step = cond.view(e, b, cfg.n_obs_steps, -1)
+    vis = per_step[..., :8]
+    assert all(torch.equal(vis[0], vis[i]) for i in range(1, e))
+    prop = per_step[..., 8:]
+    assert (prop[1] - prop[0]).abs().max() > 1e-2  # left vs base_rel proprioception differ
+    assert torch.equal(prop[0], prop[3])  # base_rel and rel_traj share base-frame proprioception (App. B.2)
+    assert router_cond is not None and torch.equal(router_cond, cond[0])  # canonical base_rel
+    out = policy.predict_action(obs_of(batch))
+    assert out.actions.shape == (2, cfg.horizon, 20)
+    losses = policy.compute_loss(batch)
+    losses["loss"].backward()
+    assert policy.obs_encoder.image_encoders["head"].backbone.conv1.weight.grad is not None
+
+
+def test_bad_input_is_refused_with_its_name() -> None:
+    cfg = preset("tiny")
+    policy = build_policy(cfg)
+    batch = make_batch(cfg, 2)
+    with pytest.raises(ValueError, match="set_normalizer"):
+        policy.predict_action(obs_of(batch))
+    norm = fit_normalizer(cfg)
+    policy.set_normalizer(norm)
+    obs = obs_of(batch)
+    with pytest.raises(ValueError, match="'gripper'"):
+        policy.predict_action({k: v for k, v in obs.items() if k != "gripper"})
+    with pytest.raises(ValueError, match="'ee_left'"):
+        policy.predict_action({**obs, "ee_left": obs["ee_left"][:, :1]})
+    bad = obs["gripper"].clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        policy.predict_action({**obs, "gripper": bad})
+    with pytest.raises(ValueError, match=r"batch\['action'\]"):
+        policy.compute_loss({**batch, "action": batch["action"][:, :-1]})
+    lacking = fit_normalizer(cfg.replace(experts=("left",), canonical="left", method="dp", weighting="single"))
+    with pytest.raises(ValueError, match="lacks frames"):
+        build_policy(cfg).set_normalizer(lacking)
+    hand = fit_normalizer(cfg.replace(layout="bimanual_hand"))
+    with pytest.raises(ValueError, match="layout"):
+        build_policy(cfg).set_normalizer(hand)
+
+
+def test_gradient_descent_fits_a_batch_through_router_experts_and_encoder() -> None:
+    # L_mix + L_aux is differentiable end to end: on one batch with fixed noise and steps, a few
+    # AdamW steps must cut the loss; every trainable part (experts, router) receives gradient.
+    cfg = preset("tiny").replace(horizon=8)
+    policy = ready(cfg, seed=1)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-2)
+    batch = make_batch(cfg, 8, seed=3)
+    losses = []
+    for _ in range(25):
+        loss = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.5 * losses[0]
+    assert policy.router is not None and policy.router.head.weight.grad.abs().sum() > 0
+    assert all(d.final_conv[1].weight.grad.abs().sum() > 0 for d in policy.denoisers)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_config_json_round_trip_for_every_preset_and_variant(name: str) -> None:
+    base = preset(name)
+    for cfg in [base, *[with_variant(base, v) for v in VARIANTS if not (v.startswith("without_") and v[8:] not in base.experts)
+                        and not (v.startswith("canonical_") and v[10:] == base.canonical)]]:
+        back = PolicyConfig.from_json(cfg.to_json())
+        assert back == cfg, cfg.name
+
+
+def test_config_validation_names_the_field() -> None:
+    with pytest.raises(ValueError, match="unknown frame"):
+        PolicyConfig(experts=("left", "elbow"))
+    with pytest.raises(ValueError, match="horizon"):
+        PolicyConfig(horizon=10)
+    with pytest.raises(ValueError, match="unknown PolicyConfig keys"):
+        PolicyConfig.from_dict({"horizn": 16})
+    with pytest.raises(ValueError, match="unknown unet keys"):
+        PolicyConfig.from_dict({"unet": {"down_dim": [8, 16]}})
+    with pytest.raises(ValueError, match="lowdim_keys must include"):
+        PolicyConfig(lowdim_keys=("gripper",))
+    with pytest.raises(ValueError, match="weighting"):
+        PolicyConfig(method="dp", experts=("base",), canonical="base", weighting="router")
+    with pytest.raises(ValueError, match="unknown frame 'elbow'"):
+        with_variant(preset("tiny"), "dp_elbow")
+    with pytest.raises(ValueError, match="unknown variant"):
+        with_variant(preset("tiny"), "best")
+
+
+def test_paper_and_real_presets_match_the_appendix() -> None:
+    paper = preset("paper")
+    assert paper.unet.down_dims == (256, 512, 1024) and paper.unet.step_embed_dim == 128
+    assert paper.unet.kernel_size == 5 and paper.unet.n_groups == 8 and paper.horizon == 16
+    assert (paper.scheduler.num_train_timesteps, paper.scheduler.num_inference_steps) == (50, 16)
+    assert [c.name for c in paper.vision.cameras] == ["head", "left_wrist", "right_wrist"]
+    assert all(c.crop == (76, 76) for c in paper.vision.cameras) and paper.router_hidden == 512
+    assert paper.experts == ("base_rel", "left", "right", "rel_traj") and paper.canonical == "base_rel"
+    real = preset("real")
+    assert real.denoiser == "dit" and real.action_layout.dim == 23 and real.horizon == 32
+    assert real.experts == ("left", "right", "rel_traj") and real.canonical == "left"
+    assert real.scheduler.num_train_timesteps == 100 and real.scheduler.beta_schedule == "squaredcos_cap_v2"
+    assert real.pointcloud.enabled and real.pointcloud.n_points == 512
+    assert [(c.name, c.resize) for c in real.vision.cameras] == [
+        ("head", (224, 224)), ("left_wrist", (96, 96)), ("right_wrist", (96, 96))]
+    with torch.device("meta"):  # structure only
+        policy = build_policy(paper)
+    counts = policy.parameter_counts()
+    assert 69e6 < counts["per_expert"] < 70e6 and counts["experts"] == 4 * counts["per_expert"]
+
+
+def test_reduced_real_config_runs_dit_pointcloud_and_look_at_point() -> None:
+    cfg = preset("real").replace(
+        vision={"cameras": []}, dit={"d_model": 32, "n_layers": 2, "n_heads": 4, "step_embed_dim": 16},
+        pointcloud={"enabled": True, "n_points": 32, "feature_dim": 16, "hidden": [16, 32]},
+        horizon=8, n_action_steps=4, router_hidden=32, scheduler={"num_train_timesteps": 100, "num_inference_steps": 4},
+    )
+    policy = perturb_(ready(cfg))
+    batch = make_batch(cfg, 2, n_points=40)
+    losses = policy.compute_loss(batch)
+    losses["loss"].backward()
+    assert policy.obs_encoder.point_encoder.proj.weight.grad is not None
+    outs = {ex: policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(0), execution=ex)
+            for ex in ("loop", "batched")}
+    assert outs["loop"].actions.shape == (2, 8, 23) and outs["loop"].expert_names == ("left", "right", "rel_traj")
+    assert (outs["loop"].actions - outs["batched"].actions).abs().max() <= 1e-4
+
+
+def test_camera_without_crop_is_resized_and_cameras_do_not_share_encoders() -> None:
+    cfg = preset("tiny").replace(vision={"cameras": [{"name": "head", "crop": None, "resize": [64, 64]},
+                                                     {"name": "left_wrist", "crop": [76, 76]}], "feature_dim": 8})
+    policy = ready(cfg).eval()
+    enc = policy.obs_encoder
+    assert enc.image_encoders["head"] is not enc.image_encoders["left_wrist"]
+    assert enc.image_encoders["head"].backbone.conv1.weight.data_ptr() != enc.image_encoders["left_wrist"].backbone.conv1.weight.data_ptr()
+    batch = make_batch(cfg, 1)
+    vis = enc.visual_features(obs_of(batch))
+    assert vis is not None and vis.shape == (1, cfg.n_obs_steps, 16)
+    with pytest.raises(ValueError, match="images/head"):
+        policy.predict_action({**obs_of(batch), "images/head": batch["images/head"][..., :2]})
