@@ -1,0 +1,245 @@
+"""sim_bridge_node: the simulated RB-Y1 on ROS 2 (stands in for the robot's drivers).
+
+Publishes (stamps are simulation time; /clock is the simulation clock):
+  /clock (rosgraph_msgs/Clock), /joint_states (sensor_msgs/JointState, every robot joint but
+  the base), /odom (nav_msgs/Odometry, odom → base, twist in base), /left_ee/wrench and
+  /right_ee/wrench (geometry_msgs/WrenchStamped, external wrench in the EE frame) at
+  ``state_rate``; /camera/{head,left_wrist,right_wrist}/image_raw (sensor_msgs/Image rgb8) at
+  ``camera_rate`` of simulation time (rendering only then).
+Subscribes: /wbc/joint_command (sensor_msgs/JointState, docs/interfaces.md); a command that is
+  not finite or has the wrong joints is refused and logged, never applied.
+Services (std_srvs/Trigger):
+  /sim/reset_episode: a new episode with the parameter ``seed`` when it is >= 0, else with the
+    next seed of the held-out evaluation range (EVAL_SEEDS.start, +1, ...); the reply's message
+    is ``seed=<n>``.
+  /sim/task_success: success = the task's success check now; message says task and seed.
+
+The node paces physics against the wall clock: each timer tick advances simulation time to
+``real_time_factor`` × elapsed wall time (at most ``max_catch_up`` s per tick, so an overloaded
+CPU slows the simulation instead of stalling it) and logs the achieved real-time factor.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from mof_core import robot_model as rm
+from sim_bridge.actuation import JointCommand
+from sim_bridge.model import CAMERA_NAMES, SimModelConfig
+from sim_bridge.sim_env import SimEnv
+from sim_bridge.tasks import EVAL_SEEDS
+
+
+def _quat_xyzw(rot: np.ndarray) -> tuple[float, float, float, float]:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(rot).as_quat()
+    return float(x), float(y), float(z), float(w)
+
+
+class SimBridgeNode(Node):
+    def __init__(self) -> None:
+        super().__init__("sim_bridge_node")
+        from geometry_msgs.msg import WrenchStamped
+        from nav_msgs.msg import Odometry
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import Image, JointState
+        from std_srvs.srv import Trigger
+
+        self._msg = {"Clock": Clock, "JointState": JointState, "Odometry": Odometry, "Wrench": WrenchStamped, "Image": Image}
+        p = self.declare_parameter
+        task = str(p("task", "lift_tray").value)
+        self.seed_param = "seed"
+        p(self.seed_param, -1)
+        model_path = str(p("model_path", "").value) or None
+        low_dim = bool(p("low_dim", False).value)
+        cameras = tuple(p("cameras", list(CAMERA_NAMES)).value) if not low_dim else ()
+        image_size = (int(p("image_height", 84).value), int(p("image_width", 84).value))
+        self.state_rate = float(p("state_rate", 100.0).value)
+        self.camera_rate = float(p("camera_rate", 10.0).value)
+        self.rtf_target = float(p("real_time_factor", 1.0).value)
+        self.max_catch_up = float(p("max_catch_up", 0.05).value)
+        self.report_period = float(p("report_period", 5.0).value)
+        for name, value, lo, hi in (
+            ("state_rate", self.state_rate, 1.0, 1000.0),
+            ("camera_rate", self.camera_rate, 0.1, 100.0),
+            ("real_time_factor", self.rtf_target, 0.01, 100.0),
+            ("max_catch_up", self.max_catch_up, 0.001, 1.0),
+        ):
+            if not lo <= value <= hi:
+                raise ValueError(f"parameter {name}={value} outside [{lo}, {hi}]")
+        self.env = SimEnv(task, SimModelConfig(model_path=model_path, cameras=cameras, image_size=image_size))
+        self._next_eval_seed = EVAL_SEEDS.start
+        self._reset(self._episode_seed())
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_clock = self.create_publisher(Clock, "/clock", qos)
+        self.pub_joints = self.create_publisher(JointState, "/joint_states", qos)
+        self.pub_odom = self.create_publisher(Odometry, "/odom", qos)
+        self.pub_wrench = {s: self.create_publisher(WrenchStamped, f"/{s}_ee/wrench", qos) for s in ("left", "right")}
+        self.pub_image = {c: self.create_publisher(Image, f"/camera/{c}/image_raw", qos) for c in cameras}
+        self.create_subscription(JointState, "/wbc/joint_command", self._on_command, qos)
+        self.create_service(Trigger, "/sim/reset_episode", self._on_reset)
+        self.create_service(Trigger, "/sim/task_success", self._on_success)
+        self.refused = 0
+        self.accepted = 0
+        self._wall0 = time.monotonic()
+        self._sim0 = self.env.time
+        self._report_wall = self._wall0
+        self._report_sim = self._sim0
+        self._next_camera = self.env.time
+        self.create_timer(1.0 / self.state_rate, self._tick)
+        self.get_logger().info(
+            f"task {task}, seed {self.env.seed}, cameras {list(cameras)} at {self.camera_rate} Hz, state at {self.state_rate} Hz"
+        )
+
+    # --------------------------------------------------------------------------- episodes
+    def _episode_seed(self) -> int:
+        seed = int(self.get_parameter(self.seed_param).value)
+        if seed >= 0:
+            return seed
+        seed = self._next_eval_seed
+        self._next_eval_seed += 1
+        return seed
+
+    def _reset(self, seed: int) -> None:
+        self.env.reset(seed)
+        self._wall0 = time.monotonic()
+        self._sim0 = self.env.time
+        self._next_camera = self.env.time
+
+    def _on_reset(self, request, response):  # type: ignore[no-untyped-def]
+        try:
+            seed = self._episode_seed()
+            self._reset(seed)
+        except ValueError as exc:
+            response.success = False
+            response.message = str(exc)
+            return response
+        response.success = True
+        response.message = f"seed={seed}"
+        self.get_logger().info(f"episode reset, seed {seed}")
+        return response
+
+    def _on_success(self, request, response):  # type: ignore[no-untyped-def]
+        response.success = self.env.success()
+        response.message = f"task={self.env.task.name} seed={self.env.seed} t={self.env.time:.2f}"
+        return response
+
+    # --------------------------------------------------------------------------- commands
+    def _on_command(self, msg) -> None:  # type: ignore[no-untyped-def]
+        try:
+            command = JointCommand.from_message(list(msg.name), list(msg.velocity), list(msg.position))
+        except ValueError as exc:
+            self.refused += 1
+            self.get_logger().warning(f"refused /wbc/joint_command (not applied): {exc}", throttle_duration_sec=1.0)
+            return
+        self.accepted += 1
+        self.env.set_command(command)
+
+    # --------------------------------------------------------------------------- stepping
+    def _tick(self) -> None:
+        try:
+            self._advance()
+        except Exception:
+            # A signal may shut the context down while a callback publishes; that is a stop,
+            # not a failure. Anything else is re-raised.
+            if self.context.ok():
+                raise
+
+    def _advance(self) -> None:
+        now = time.monotonic()
+        ideal = self._sim0 + (now - self._wall0) * self.rtf_target
+        target = min(ideal, self.env.time + self.max_catch_up)
+        h = self.env.timestep
+        while self.env.time + 0.5 * h < target:
+            self.env.step()
+            if self.pub_image and self.env.time + 0.5 * h >= self._next_camera:
+                self._publish_images()
+                self._next_camera += 1.0 / self.camera_rate
+        # When the CPU falls behind, re-anchor so the simulation slows instead of racing later.
+        if ideal - self.env.time > self.max_catch_up:
+            self._wall0 = now
+            self._sim0 = self.env.time
+        self._publish_state()
+        if now - self._report_wall >= self.report_period:
+            rtf = (self.env.time - self._report_sim) / (now - self._report_wall)
+            self.get_logger().info(
+                f"real-time factor {rtf:.2f} (sim t={self.env.time:.1f} s), commands accepted {self.accepted}, refused {self.refused}"
+            )
+            self._report_wall = now
+            self._report_sim = self.env.time
+
+    def _stamp(self):  # type: ignore[no-untyped-def]
+        from builtin_interfaces.msg import Time
+
+        t = self.env.time
+        sec = int(t)
+        return Time(sec=sec, nanosec=round((t - sec) * 1e9) % 1_000_000_000)
+
+    def _publish_state(self) -> None:
+        stamp = self._stamp()
+        clock = self._msg["Clock"]()
+        clock.clock = stamp
+        self.pub_clock.publish(clock)
+        names, q, qd = self.env.joint_state()
+        js = self._msg["JointState"]()
+        js.header.stamp = stamp
+        js.name = list(names)
+        js.position = q.tolist()
+        js.velocity = qd.tolist()
+        self.pub_joints.publish(js)
+        base = self.env.base_pose()
+        twist = self.env.base_twist()
+        odom = self._msg["Odometry"]()
+        odom.header.stamp = stamp
+        odom.header.frame_id = "odom"
+        odom.child_frame_id = "base"
+        pos = odom.pose.pose.position
+        pos.x, pos.y, pos.z = (float(v) for v in base[:3, 3])
+        ori = odom.pose.pose.orientation
+        ori.x, ori.y, ori.z, ori.w = _quat_xyzw(base[:3, :3])
+        lin, ang = odom.twist.twist.linear, odom.twist.twist.angular
+        lin.x, lin.y, lin.z = (float(v) for v in twist[:3])
+        ang.x, ang.y, ang.z = (float(v) for v in twist[3:])
+        self.pub_odom.publish(odom)
+        for side, ee in rm.EE_FRAMES.items():
+            force, torque = self.env.wrench.compute(self.env.data, side)
+            w = self._msg["Wrench"]()
+            w.header.stamp = stamp
+            w.header.frame_id = ee.name
+            w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(v) for v in force)
+            w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(v) for v in torque)
+            self.pub_wrench[side].publish(w)
+
+    def _publish_images(self) -> None:
+        stamp = self._stamp()
+        for name, image in self.env.render().items():
+            msg = self._msg["Image"]()
+            msg.header.stamp = stamp
+            msg.header.frame_id = f"{name}_camera"
+            msg.height, msg.width = int(image.shape[0]), int(image.shape[1])
+            msg.encoding = "rgb8"
+            msg.is_bigendian = 0
+            msg.step = int(image.shape[1] * 3)
+            msg.data = image.tobytes()
+            self.pub_image[name].publish(msg)
+
+    def destroy_node(self) -> None:
+        self.env.close()
+        super().destroy_node()
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    from mof_ros.runtime import run_node
+
+    return run_node(SimBridgeNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,67 @@
+"""The external wrench on each hand, as a calibrated wrist F/T sensor reports it.
+
+W = (f, τ): the sum over every contact between a hand body (``link_*_arm_6`` and its subtree:
+EE body, fingers) and anything that is not part of the same hand, of the force the other body
+exerts on the hand, and its moment about the tool centre p_ee:
+
+    f_w = Σ_c F_c,   τ_w = Σ_c (x_c - p_ee) × F_c,   f = Rᵀ f_w,  τ = Rᵀ τ_w   (R = R_world_ee)
+
+Built from contacts, it excludes the hand's own weight and inertia by construction, which is
+what the gravity compensation ("calibration") of a real sensor aims for; the raw readings of
+the MuJoCo force/torque sensors at ``*_wrist_ft`` (weight included) are available separately.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from mof_core import robot_model as rm
+
+
+def subtree_bodies(model: mujoco.MjModel, root: str) -> frozenset[int]:
+    """Ids of ``root`` and every body below it."""
+    root_id = model.body(root).id
+    ids = {root_id}
+    for b in range(root_id + 1, model.nbody):
+        parent = int(model.body_parentid[b])
+        if parent in ids:
+            ids.add(b)
+    return frozenset(ids)
+
+
+class HandWrench:
+    """External wrench on the left and right hands, in their EE frames."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
+        self.hands = {side: subtree_bodies(model, ee.parent_body) for side, ee in rm.EE_FRAMES.items()}
+        self.sites = {side: model.site(ee.name).id for side, ee in rm.EE_FRAMES.items()}
+        self._f6 = np.zeros(6)
+
+    def compute(self, data: mujoco.MjData, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """(force (3,) N, torque (3,) N·m about the tool centre), both in the EE frame."""
+        hand = self.hands[side]
+        site = self.sites[side]
+        p_ee = data.site_xpos[site]
+        rot = data.site_xmat[site].reshape(3, 3)
+        force = np.zeros(3)
+        torque = np.zeros(3)
+        geom_body = self.model.geom_bodyid
+        for i in range(data.ncon):
+            contact = data.contact[i]
+            b1 = int(geom_body[contact.geom1])
+            b2 = int(geom_body[contact.geom2])
+            in1, in2 = b1 in hand, b2 in hand
+            if in1 == in2:
+                continue
+            mujoco.mj_contactForce(self.model, data, i, self._f6)
+            frame = contact.frame.reshape(3, 3)
+            # The contact force acts on geom2 along +frame (normal from geom1 to geom2).
+            f_world = frame.T @ self._f6[:3]
+            t_world = frame.T @ self._f6[3:]
+            if in1:
+                f_world, t_world = -f_world, -t_world
+            force += f_world
+            torque += np.cross(contact.pos - p_ee, f_world) + t_world
+        return rot.T @ force, rot.T @ torque

@@ -1,0 +1,130 @@
+"""mof_core.robot_model: model path resolution, constants read off the model, and MuJoCo and
+Pinocchio agreeing on the kinematics (frames and Jacobians) of the same file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mof_core import robot_model as rm
+
+
+def test_resolve_explicit_file_dir_env_and_default(tmp_path, monkeypatch) -> None:
+    monkeypatch.delenv("MOF_RBY1_MODEL", raising=False)
+    monkeypatch.delenv("MENAGERIE_ROOT", raising=False)
+    assert rm.resolve_model_path() == rm.DEFAULT_MODEL_PATH
+    mjcf = tmp_path / "robot.xml"
+    mjcf.write_text("<mujoco/>")
+    assert rm.resolve_model_path(mjcf) == mjcf
+    menagerie = tmp_path / "menagerie"
+    (menagerie / "rainbow_robotics_rby1").mkdir(parents=True)
+    (menagerie / "rainbow_robotics_rby1" / "rby1.xml").write_text("<mujoco/>")
+    assert rm.resolve_model_path(menagerie) == menagerie / "rainbow_robotics_rby1" / "rby1.xml"
+    monkeypatch.setenv("MENAGERIE_ROOT", str(menagerie))
+    assert rm.resolve_model_path() == menagerie / "rainbow_robotics_rby1" / "rby1.xml"
+    monkeypatch.setenv("MOF_RBY1_MODEL", str(mjcf))  # the env variable wins over Menagerie
+    assert rm.resolve_model_path() == mjcf
+
+
+def test_missing_model_names_every_option(tmp_path, monkeypatch) -> None:
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        rm.resolve_model_path(tmp_path / "nope.xml")
+    with pytest.raises(FileNotFoundError, match="Menagerie"):
+        rm.resolve_model_path(tmp_path)  # a directory without the robot
+    monkeypatch.delenv("MOF_RBY1_MODEL", raising=False)
+    monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
+    monkeypatch.setattr(rm, "DEFAULT_MODEL_PATH", tmp_path / "missing.xml")
+    with pytest.raises(FileNotFoundError) as err:
+        rm.resolve_model_path()
+    text = str(err.value)
+    for option in ("explicit path", "$MOF_RBY1_MODEL", "$MENAGERIE_ROOT", "missing.xml", "Nothing is downloaded"):
+        assert option in text
+
+
+def test_joint_groups_and_limits() -> None:
+    assert len(rm.ACTUATED_JOINTS) == 22 and len(set(rm.ACTUATED_JOINTS)) == 22
+    assert rm.COMMAND_JOINTS[-2:] == ("left_gripper", "right_gripper")
+    assert set(rm.JOINT_VELOCITY_LIMITS) == set(rm.ACTUATED_JOINTS + rm.WHEEL_JOINTS)
+    assert all(0.5 < v < 7.0 for v in rm.JOINT_VELOCITY_LIMITS.values())
+    assert set(rm.HOME_POSITIONS) == set(rm.ACTUATED_JOINTS)
+
+
+def test_wheel_geometry_is_read_off_the_model() -> None:
+    radius, separation = rm.wheel_geometry_from_model()
+    assert radius == pytest.approx(rm.WHEEL_RADIUS, abs=1e-6)
+    assert separation == pytest.approx(rm.WHEEL_SEPARATION, abs=1e-6)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-0.4, 0.4), st.floats(-1.5, 1.5))
+def test_wheel_velocities_invert(forward: float, yaw_rate: float) -> None:
+    right, left = rm.wheel_velocities(forward, yaw_rate)
+    v, w = rm.base_twist_from_wheels(right, left)
+    assert v == pytest.approx(forward, abs=1e-12) and w == pytest.approx(yaw_rate, abs=1e-12)
+    if forward > 0 and yaw_rate == 0:
+        assert right < 0 and left < 0  # both axes point along -y: forward is negative
+
+
+def test_ee_frame_spec_validates() -> None:
+    with pytest.raises(ValueError, match="4x4"):
+        rm.EEFrameSpec("x", "b", np.eye(3))
+    bad = np.eye(4)
+    bad[0, 0] = 2.0
+    with pytest.raises(ValueError, match="SO"):
+        rm.EEFrameSpec("x", "b", bad)
+    spec = rm.EE_FRAMES["left"]
+    with pytest.raises(ValueError):
+        spec.offset[0, 0] = 5.0  # read-only
+
+
+def _random_state(model, rng):  # type: ignore[no-untyped-def]
+    qpos = model.qpos0.copy()
+    for j in range(model.njnt):
+        adr = model.jnt_qposadr[j]
+        if model.jnt_type[j] == 0:  # free
+            qpos[adr : adr + 3] = rng.uniform(-1, 1, 3)
+            quat = rng.normal(size=4)
+            qpos[adr + 3 : adr + 7] = quat / np.linalg.norm(quat)
+        else:
+            lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-3.0, 3.0)
+            qpos[adr] = rng.uniform(lo, hi)
+    return qpos, rng.normal(size=model.nv)
+
+
+def test_mujoco_and_pinocchio_agree_on_frames_and_jacobians() -> None:
+    import mujoco
+    import pinocchio as pin
+
+    from sim_bridge.model import load_model
+
+    pmodel = rm.build_pinocchio_model()
+    assert pmodel.names[1] == "root_joint" and pmodel.nq == 35 and pmodel.nv == 34
+    pdata = pmodel.createData()
+    # The simulator's model (with the sites the loader adds) against Pinocchio's frames.
+    mmodel = load_model()
+    mdata = mujoco.MjData(mmodel)
+    rng = np.random.default_rng(0)
+    jp, jr = np.zeros((3, mmodel.nv)), np.zeros((3, mmodel.nv))
+    for _ in range(5):
+        qpos, qvel = _random_state(mmodel, rng)
+        mdata.qpos[:] = qpos
+        mujoco.mj_forward(mmodel, mdata)
+        q = rm.qpos_mujoco_to_pinocchio(qpos)
+        v = rm.qvel_mujoco_to_pinocchio(qpos, qvel)
+        pin.computeJointJacobians(pmodel, pdata, q)
+        pin.updateFramePlacements(pmodel, pdata)
+        for ee in rm.EE_FRAMES.values():
+            sid = mmodel.site(ee.name).id
+            fid = pmodel.getFrameId(ee.name)
+            oMf = pdata.oMf[fid]
+            assert np.allclose(oMf.translation, mdata.site_xpos[sid], atol=1e-9)
+            assert np.allclose(oMf.rotation, mdata.site_xmat[sid].reshape(3, 3), atol=1e-9)
+            jac = pin.getFrameJacobian(pmodel, pdata, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            mujoco.mj_jacSite(mmodel, mdata, jp, jr, sid)
+            # The same end-effector twist from each library's own velocity convention.
+            assert np.allclose(jac @ v, np.concatenate([jp @ qvel, jr @ qvel]), atol=1e-8)
+        for body in ("link_torso_5", "link_head_2", "link_right_arm_3"):
+            bid = mmodel.body(body).id
+            assert np.allclose(pdata.oMf[pmodel.getFrameId(body)].translation, mdata.xpos[bid], atol=1e-9)

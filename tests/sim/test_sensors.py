@@ -1,0 +1,24 @@
+"""sim_bridge.sensors: the external hand wrench is zero in free space and carries the held
+object's weight once the hands lift it (gravity of the hands themselves excluded)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim_bridge.scripted import ScriptedDemo
+
+
+def test_wrench_is_zero_in_free_space_and_weighs_the_lifted_tray(make_env) -> None:
+    env = make_env("lift_tray")
+    obs = env.reset(seed=4)
+    assert np.allclose(obs["wrench_left"], 0.0) and np.allclose(obs["wrench_right"], 0.0)
+    record = ScriptedDemo(env).run(seed=4, record=False)
+    assert record.success
+    env.step(None, 0.5)  # hold the tray still
+    total = np.zeros(3)
+    for side in ("left", "right"):
+        f = env.observation(images=False)[f"wrench_{side}"][:3]
+        total += env.ee_pose_world(side)[:3, :3] @ f  # EE frame -> world
+    tray = env.model.body("tray").id
+    mass = env.model.body_subtreemass[tray]
+    assert np.allclose(total, [0.0, 0.0, -mass * 9.81], atol=0.15 * mass * 9.81), total
