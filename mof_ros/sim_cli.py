@@ -24,12 +24,9 @@ lock for the run, and is stopped by its own PID (SIGINT, then SIGKILL) however t
 from __future__ import annotations
 
 import argparse
-import fcntl
 import itertools
 import json
 import os
-import random
-import signal
 import subprocess
 import sys
 import threading
@@ -39,6 +36,8 @@ from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
+
+from mof_ros.processes import held_domain_id, stop_process
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 INSTALL_LIB = REPO_ROOT / "install" / "mof_ros" / "lib" / "mof_ros"
@@ -57,7 +56,6 @@ GUARD_RESET_SERVICE = "/wbc/reset_guard"
 #: episode time limit = this x the task's scripted-demo length, unless --episode-time is given.
 TIME_LIMIT_FACTOR = 2.0
 NODE_NAMES = ("sim_bridge_node", "controller_node", "policy_node")
-_DOMAIN_LOCK_DIR = Path(os.environ.get("MOF_DOMAIN_LOCK_DIR", "/tmp/mof-ros-domains"))
 
 
 @dataclass(frozen=True)
@@ -144,23 +142,8 @@ def private_domain(requested: int | None) -> Iterator[int]:
     if requested is not None:
         yield int(requested)
         return
-    _DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
-    candidates = list(range(100, 200))
-    random.shuffle(candidates)
-    for domain in candidates:
-        handle = open(_DOMAIN_LOCK_DIR / f"{domain}.lock", "w")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            continue
-        try:
-            yield domain
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-            handle.close()
-        return
-    raise RuntimeError("no free ROS_DOMAIN_ID in 100..199")
+    with held_domain_id(range(100, 200)) as domain:
+        yield domain
 
 
 def checkpoint_cameras(checkpoint: Path) -> tuple[str, ...]:
@@ -200,19 +183,6 @@ def child_commands(cfg: SimRunConfig) -> dict[str, list[str]]:
               "-p", f"checkpoint:={cfg.checkpoint}", "-p", f"device:={cfg.device}",
               "-p", f"replan_period:={cfg.replan_period}", "-p", f"num_threads:={cfg.policy_threads}"]
     return {"sim_bridge_node": sim, "controller_node": controller, "policy_node": policy}
-
-
-def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
-    """SIGINT (a node's clean stop), wait, then SIGKILL; by this process's own PID only."""
-    if proc.poll() is None:
-        with suppress(ProcessLookupError):
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-    return proc.returncode
 
 
 class Children:

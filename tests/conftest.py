@@ -8,13 +8,13 @@ the test, so two pytest processes, or two developers' test runs, never share one
 
 from __future__ import annotations
 
-import fcntl
 import os
-import random
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from mof_ros.processes import held_domain_id
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -22,30 +22,12 @@ os.environ.setdefault("ROS_DOMAIN_ID", "77")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-_DOMAIN_RANGE = range(20, 100)
-_LOCK_DIR = Path(os.environ.get("MOF_DOMAIN_LOCK_DIR", "/tmp/mof-ros-domains"))
-
 
 @pytest.fixture
 def ros_domain_id() -> Iterator[int]:
     """A ROS_DOMAIN_ID nobody else on this machine is using for the length of the test."""
-    _LOCK_DIR.mkdir(parents=True, exist_ok=True)
-    candidates = list(_DOMAIN_RANGE)
-    random.shuffle(candidates)
-    for domain in candidates:
-        handle = open(_LOCK_DIR / f"{domain}.lock", "w")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            continue
-        try:
-            yield domain
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-            handle.close()
-        return
-    raise RuntimeError("no free ROS_DOMAIN_ID in 20..99")
+    with held_domain_id(range(20, 100)) as domain:
+        yield domain
 
 
 @pytest.fixture

@@ -6,12 +6,13 @@ stopped by its own PID, SIGINT first, then SIGKILL, also when the test fails.
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+
+from mof_ros.processes import stop_process
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 INSTALL_LIB = REPO_ROOT / "install" / "mof_ros" / "lib" / "mof_ros"
@@ -23,18 +24,6 @@ def executable(name: str) -> str:
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing: run scripts/setup")
     return str(path)
-
-
-def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
-    """SIGINT, wait, then SIGKILL. Returns the exit code."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-    return proc.returncode
 
 
 @contextmanager
