@@ -1,0 +1,239 @@
+"""The acceptance experiment of the paper's Fig. 1: which action frame makes the task easy?
+
+    python -m mof_core.experiments.fig1 --out /tmp/fig1 [--steps 1500] [--json] [--check]
+
+On the synthetic dataset of `mof_core.data.synthetic` (two arms; targets fixed in the left EE
+frame while the EE poses are spread in the base frame) every variant below is trained with the
+same data, seed, number of steps and hyperparameters through the same code as ``mof train``
+(`prepare_training` + `train`, checkpoints included), reloaded from its checkpoint with
+`load_policy`, and evaluated offline on held-out episodes (`evaluate_action_error`: mean
+position error in m, rotation error in rad, of the predicted chunk vs the demonstration).
+
+Variants: ``dp_base`` (single-frame DP in the base frame), ``dp_left`` (in the left EE frame),
+``mof_moe`` (MoF, learned router), ``mof_ensemble`` (MoF, uniform weights) and
+``mof_ensemble+ortho_proj`` (MoF-Ensemble with the orthogonal projection of noisy rotations
+before each frame change: the paper's Table 3 ablation that collapses).
+
+Model: the ``tiny`` policy preset (horizon 8, DDIM 20 train / 4 inference steps) with a wider
+two-level U-Net (``FIG1_UNET``, [64, 128]): sized so that five variants train in about 20 min on
+this shared 2-core CPU. The variants can be split over processes (``--variants``) and the
+results combined with ``--merge DIR DIR``.
+
+Acceptance (printed, and the exit code with ``--check``), on the position error e and the
+rotation error ρ:
+
+    e(dp_left) < left_margin · e(dp_base)                            left clearly beats base
+    e(mof_moe), e(mof_ensemble) ≤ (1 + tolerance) · min(e(dp_left), e(dp_base))
+    ρ(mof_ensemble+ortho_proj) > ortho_margin · ρ(mof_ensemble)      the projection hurts
+
+Writes ``results.json`` and a bar chart ``fig1.png`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+DEFAULT_VARIANTS = ("dp_base", "dp_left", "mof_moe", "mof_ensemble", "mof_ensemble+ortho_proj")
+#: low-dimensional observations (no images); base_pose is left out: the task does not depend on
+#: where the base stands in the odometry frame.
+LOWDIM_KEYS = ["ee_left", "ee_right", "gripper"]
+FIG1_UNET = {"down_dims": [64, 128], "step_embed_dim": 16, "kernel_size": 3, "n_groups": 8, "cond_predict_scale": True}
+
+
+@dataclass
+class Fig1Settings:
+    """What one run of the experiment uses (all variants share it)."""
+
+    preset: str = "tiny"
+    steps: int = 1500
+    batch_size: int = 32
+    lr: float = 1e-3
+    warmup_steps: int = 50
+    seed: int = 0
+    n_episodes: int = 48
+    val_episodes: int = 8
+    episode_length: int = 40
+    eval_windows: int | None = 256
+    variants: tuple[str, ...] = DEFAULT_VARIANTS
+    #: the tiny preset's U-Net is too narrow to denoise a 20-D chunk (16 channels at full
+    #: resolution, and Diffusion Policy's U-Net drops the full-resolution skip): two wider levels
+    policy_overrides: dict[str, Any] = field(default_factory=lambda: {"unet": dict(FIG1_UNET)})
+    left_margin: float = 0.7
+    tolerance: float = 0.15
+    ortho_margin: float = 1.5
+    #: one thread: on a shared, loaded machine two OpenMP threads spin and run slower
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.n_episodes <= self.val_episodes or self.val_episodes < 1:
+            raise ValueError("need steps >= 1 and 1 <= val_episodes < n_episodes")
+        self.variants = tuple(self.variants)
+        if not self.variants:
+            raise ValueError("no variants to run")
+
+
+def run_config_for(settings: Fig1Settings, variant: str) -> Any:
+    from mof_core.train.config import RunConfig, TrainConfig, named_config
+
+    d = named_config(f"{settings.preset}:{variant}")
+    policy = {**d["policy"], "lowdim_keys": LOWDIM_KEYS, **settings.policy_overrides}
+    train = TrainConfig(steps=settings.steps, batch_size=settings.batch_size, lr=settings.lr,
+                        warmup_steps=settings.warmup_steps, seed=settings.seed, val_episodes=settings.val_episodes,
+                        log_every=max(1, settings.steps // 10), num_threads=settings.num_threads)
+    return RunConfig(policy=policy, train=train, name=f"fig1:{variant}")
+
+
+def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Train and evaluate every variant; returns the results dict (also written to results.json)."""
+    import torch
+
+    from mof_core.data.sampler import SequenceSampler
+    from mof_core.data.store import EpisodeStore
+    from mof_core.data.synthetic import Fig1DatasetConfig, make_fig1_store
+    from mof_core.train.action_error import evaluate_action_error, window_indices
+    from mof_core.train.checkpoint import load_policy
+    from mof_core.train.loop import train
+    from mof_core.train.setup import prepare_training, split_episodes
+
+    torch.set_num_threads(settings.num_threads)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_cfg = Fig1DatasetConfig(n_episodes=settings.n_episodes, episode_length=settings.episode_length, seed=settings.seed)
+    store_path = out / "fig1.zarr"
+    make_fig1_store(store_path, data_cfg, overwrite=True, progress=progress)
+    store = EpisodeStore.open(store_path)
+    _, val_eps = split_episodes(store.n_episodes, settings.val_episodes)
+    results: dict[str, Any] = {"settings": {k: v for k, v in settings.__dict__.items()}, "variants": {}}
+    for variant in settings.variants:
+        run = run_config_for(settings, variant)
+        t0 = time.monotonic()
+        setup = prepare_training(run, store, progress=False)
+        trained = train(setup.policy, setup.sampler, setup.normalizer, run, out / variant.replace("+", "_"),
+                        progress=progress)
+        train_s = time.monotonic() - t0
+        policy = load_policy(trained.checkpoint, "cpu")  # what `mof eval` and the policy node load
+        cfg = policy.config
+        sampler = SequenceSampler(store, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon, keys=cfg.obs_keys,
+                                  episodes=val_eps)
+        err = evaluate_action_error(policy, sampler, window_indices(len(sampler), settings.eval_windows),
+                                    seed=settings.seed)
+        results["variants"][variant] = {**err.to_dict(), "final_loss": trained.final_loss, "train_s": round(train_s, 1),
+                                        "checkpoint": str(trained.checkpoint)}
+        # results so far survive an interrupted run; one line per variant on stderr
+        (out / "results.json").write_text(json.dumps(results, indent=2))
+        print(f"{variant:>26}: position {err.position_error_m:.4f} m  rotation {err.rotation_error_rad:.4f} rad "
+              f"({train_s:.0f} s)", file=sys.stderr, flush=True)
+    results["acceptance"] = acceptance(results["variants"], settings)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    bar_chart(results, out / "fig1.png")
+    return results
+
+
+def merge_results(paths: list[str | Path], settings: Fig1Settings) -> dict[str, Any]:
+    """Combine the results.json of runs that split the variants between processes (same
+    settings but ``variants``): the variants in order of appearance, acceptance recomputed."""
+    merged: dict[str, Any] = {"settings": None, "variants": {}}
+    for path in paths:
+        path = Path(path)
+        r = json.loads((path / "results.json" if path.is_dir() else path).read_text())
+        own = {k: v for k, v in r["settings"].items() if k != "variants"}
+        if merged["settings"] is None:
+            merged["settings"] = own
+        elif own != merged["settings"]:
+            raise ValueError(f"{path}: settings differ from the first run's; results are not comparable")
+        merged["variants"].update(r["variants"])
+    merged["acceptance"] = acceptance(merged["variants"], settings)
+    return merged
+
+
+def acceptance(variants: dict[str, dict[str, Any]], settings: Fig1Settings) -> dict[str, Any]:
+    """The three checks of the module docstring (where the variants they compare ran).
+
+    Position error for the frame comparisons; rotation error for the projection ablation: the
+    projection replaces the noisy rotation columns before the frame change, positions are
+    transformed with the (clean) EE poses either way, so it is the rotations it destroys.
+    """
+    e = {k: v["position_error_m"] for k, v in variants.items()}
+    r = {k: v.get("rotation_error_rad", float("nan")) for k, v in variants.items()}
+    checks: dict[str, Any] = {}
+    if "dp_left" in e and "dp_base" in e:
+        checks["left_beats_base"] = e["dp_left"] < settings.left_margin * e["dp_base"]
+        best = min(e["dp_left"], e["dp_base"])
+        for mof in ("mof_moe", "mof_ensemble"):
+            if mof in e:
+                checks[f"{mof}_at_least_best_single"] = e[mof] <= (1 + settings.tolerance) * best
+    if "mof_ensemble" in r and "mof_ensemble+ortho_proj" in r:
+        checks["ortho_proj_hurts_ensemble"] = r["mof_ensemble+ortho_proj"] > settings.ortho_margin * r["mof_ensemble"]
+    checks["all"] = bool(checks) and all(checks.values())  # no check ran: nothing was shown
+    return checks
+
+
+def bar_chart(results: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results["variants"])
+    pos = [results["variants"][n]["position_error_m"] for n in names]
+    rot = [results["variants"][n]["rotation_error_rad"] for n in names]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, values, label in ((axes[0], pos, "position error (m)"), (axes[1], rot, "rotation error (rad)")):
+        ax.bar(range(len(names)), values, color=["#888", "#3a7", "#37c", "#59e", "#c44"][: len(names)])
+        ax.set_xticks(range(len(names)))
+        ax.set_xticklabels(names, rotation=25, ha="right", fontsize=8)
+        ax.set_ylabel(label)
+    s = results["settings"]
+    fig.suptitle(f"Fig. 1 synthetic task: {s['preset']} models, {s['steps']} steps, held-out episodes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def format_table(results: dict[str, Any]) -> str:
+    lines = [f"{'variant':>26} | {'position (m)':>12} | {'rotation (rad)':>14} | {'train s':>7}"]
+    lines.append("-" * len(lines[0]))
+    for name, r in results["variants"].items():
+        lines.append(f"{name:>26} | {r['position_error_m']:12.4f} | {r['rotation_error_rad']:14.4f} | {r['train_s']:7.0f}")
+    lines.append("acceptance: " + ", ".join(f"{k}={v}" for k, v in results["acceptance"].items()))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="/tmp/mof_fig1", help="output directory (store, checkpoints, results, PNG)")
+    parser.add_argument("--preset", default=Fig1Settings.preset)
+    parser.add_argument("--steps", type=int, default=Fig1Settings.steps)
+    parser.add_argument("--batch-size", type=int, default=Fig1Settings.batch_size)
+    parser.add_argument("--lr", type=float, default=Fig1Settings.lr)
+    parser.add_argument("--seed", type=int, default=Fig1Settings.seed)
+    parser.add_argument("--episodes", type=int, default=Fig1Settings.n_episodes)
+    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
+    parser.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
+    parser.add_argument("--check", action="store_true", help="exit with 1 when an acceptance check fails")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--merge", nargs="+", metavar="DIR",
+                        help="do not train: combine the results.json of runs that split the variants (writes --out)")
+    args = parser.parse_args(argv)
+    settings = Fig1Settings(preset=args.preset, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                            n_episodes=args.episodes, variants=tuple(args.variants))
+    if args.merge:
+        results = merge_results(args.merge, settings)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(results, indent=2))
+        bar_chart(results, out / "fig1.png")
+    else:
+        results = run_experiment(settings, args.out, progress=not args.no_progress)
+    print(json.dumps(results) if args.json else format_table(results))
+    return 0 if (results["acceptance"]["all"] or not args.check) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""A small, fast Fig. 1 acceptance: after the same steps, DP in the left EE frame has a much lower
+action error than DP in the base frame on the synthetic left-frame task.
+
+The full experiment (all five variants, more steps) is `python -m mof_core.experiments.fig1`;
+its numbers are in docs/training.md.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mof_core.experiments.fig1 import Fig1Settings, format_table, run_experiment
+
+
+def test_left_frame_policy_beats_base_frame_policy(tmp_path: Path) -> None:
+    settings = Fig1Settings(preset="tiny", steps=150, batch_size=32, lr=1e-3, warmup_steps=20, seed=0,
+                            n_episodes=20, val_episodes=4, episode_length=30, eval_windows=48,
+                            variants=("dp_base", "dp_left"))
+    results = run_experiment(settings, tmp_path, progress=False)
+    base = results["variants"]["dp_base"]["position_error_m"]
+    left = results["variants"]["dp_left"]["position_error_m"]
+    print(format_table(results))
+    assert left < 0.6 * base, (left, base)
+    assert results["acceptance"]["left_beats_base"]
+    # what the experiment leaves behind
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert set(saved["variants"]) == {"dp_base", "dp_left"}
+    assert (tmp_path / "fig1.png").stat().st_size > 1000
+    assert Path(saved["variants"]["dp_left"]["checkpoint"], "config.json").exists()
+
+
+def test_acceptance_checks_and_merge(tmp_path: Path) -> None:
+    from mof_core.experiments.fig1 import acceptance, merge_results
+
+    settings = Fig1Settings()
+    good = {"dp_base": 0.8, "dp_left": 0.1, "mof_moe": 0.105, "mof_ensemble": 0.09, "mof_ensemble+ortho_proj": 0.5}
+
+    def table(pos: dict[str, float]) -> dict[str, dict[str, float]]:
+        # rotation error follows the position error here (the ortho check reads rotations)
+        return {k: {"position_error_m": v, "rotation_error_rad": 2 * v} for k, v in pos.items()}
+
+    res = acceptance(table(good), settings)
+    assert res == {"left_beats_base": True, "mof_moe_at_least_best_single": True,
+                   "mof_ensemble_at_least_best_single": True, "ortho_proj_hurts_ensemble": True, "all": True}
+    bad = {**good, "mof_moe": 0.2, "mof_ensemble+ortho_proj": 0.1}
+    res = acceptance(table(bad), settings)
+    assert not res["mof_moe_at_least_best_single"] and not res["ortho_proj_hurts_ensemble"] and not res["all"]
+    assert acceptance({}, settings)["all"] is False  # nothing checked is not a pass
+    for name, variants in (("a", ("dp_base", "dp_left")), ("b", ("mof_ensemble",))):
+        d = tmp_path / name
+        d.mkdir()
+        r = {"settings": {**settings.__dict__, "variants": list(variants)},
+             "variants": {v: {"position_error_m": good[v], "rotation_error_rad": 0.1, "train_s": 1} for v in variants}}
+        (d / "results.json").write_text(json.dumps(r))
+    merged = merge_results([tmp_path / "a", tmp_path / "b"], settings)
+    assert list(merged["variants"]) == ["dp_base", "dp_left", "mof_ensemble"]
+    assert merged["acceptance"]["mof_ensemble_at_least_best_single"] and "ortho_proj_hurts_ensemble" not in merged["acceptance"]
+    other = json.loads((tmp_path / "b" / "results.json").read_text())
+    other["settings"]["steps"] = 7
+    (tmp_path / "b" / "results.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="settings differ"):
+        merge_results([tmp_path / "a", tmp_path / "b"], settings)
