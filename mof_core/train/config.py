@@ -48,6 +48,10 @@ class TrainConfig:
     device: str = "cpu"
     #: torch intra-op threads per process (the CI machine has 2 cores for everybody).
     num_threads: int = 2
+    #: the normalizer's position scale: "per_frame" (one isotropic scale per frame; the noise map
+    #: carries s_c/s_m) or "shared" (one scale for all frames; the noise map is orthogonal). See
+    #: mof_core.normalizer.
+    normalizer_position_scale: str = "per_frame"
 
     def __post_init__(self) -> None:
         self.betas = (float(self.betas[0]), float(self.betas[1]))
@@ -73,6 +77,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.ema_max_decay must lie in [0, 1), got {self.ema_max_decay}")
         if self.ema_power <= 0:
             raise ValueError(f"TrainConfig.ema_power must be > 0, got {self.ema_power}")
+        if self.normalizer_position_scale not in ("per_frame", "shared"):
+            raise ValueError("TrainConfig.normalizer_position_scale must be 'per_frame' or 'shared', "
+                             f"got {self.normalizer_position_scale!r}")
         if not isinstance(self.device, str) or not self.device:
             raise ValueError(f"TrainConfig.device must be a device string, got {self.device!r}")
 

@@ -77,6 +77,7 @@ def prepare_training(run_config: RunConfig, store: EpisodeStore, resume: LoadedC
         normalizer = resume.normalizer
     else:
         normalizer = fit_normalizer(sampler, policy_config.frames_needed, max_samples=max_normalizer_samples,
+                                    position_scale_mode=run_config.train.normalizer_position_scale,
                                     progress=progress)
     torch.manual_seed(run_config.train.seed)  # the initial weights depend on the seed only
     policy = build_policy_from_config(policy_config.to_dict())

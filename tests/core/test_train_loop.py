@@ -173,3 +173,16 @@ def test_mof_train_and_mof_eval_command_lines(store: EpisodeStore, tmp_path: Pat
                           "--out", str(tmp_path / "x"), "--no-progress"], env=env, cwd=REPO, capture_output=True,
                          text=True, timeout=120)
     assert bad.returncode != 0 and "does not exist" in bad.stderr
+
+
+def test_normalizer_position_scale_switch_reaches_the_normalizer(store: EpisodeStore) -> None:
+    with pytest.raises(ValueError, match="normalizer_position_scale"):
+        TrainConfig(normalizer_position_scale="per_axis")
+    scales = {}
+    for mode in ("per_frame", "shared"):
+        _, setup = _setup(store, "tiny", [f"train.normalizer_position_scale={mode}"])
+        scales[mode] = dict(setup.normalizer.position_scale)
+    # Fig. 1 data: targets fixed in the left frame, spread in the base frame, so the per-frame
+    # scales differ; the shared mode gives every frame the same one.
+    assert len(set(scales["shared"].values())) == 1
+    assert len({round(v, 9) for v in scales["per_frame"].values()}) > 1
