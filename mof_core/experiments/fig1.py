@@ -69,6 +69,8 @@ class Fig1Settings:
     ortho_margin: float = 1.5
     #: one thread: on a shared, loaded machine two OpenMP threads spin and run slower
     num_threads: int = 1
+    #: TrainConfig.normalizer_position_scale: "per_frame" or "shared"
+    normalizer_position_scale: str = "per_frame"
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_episodes <= self.val_episodes or self.val_episodes < 1:
@@ -85,7 +87,8 @@ def run_config_for(settings: Fig1Settings, variant: str) -> Any:
     policy = {**d["policy"], "lowdim_keys": LOWDIM_KEYS, **settings.policy_overrides}
     train = TrainConfig(steps=settings.steps, batch_size=settings.batch_size, lr=settings.lr,
                         warmup_steps=settings.warmup_steps, seed=settings.seed, val_episodes=settings.val_episodes,
-                        log_every=max(1, settings.steps // 10), num_threads=settings.num_threads)
+                        log_every=max(1, settings.steps // 10), num_threads=settings.num_threads,
+                        normalizer_position_scale=settings.normalizer_position_scale)
     return RunConfig(policy=policy, train=train, name=f"fig1:{variant}")
 
 
@@ -215,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=Fig1Settings.seed)
     parser.add_argument("--episodes", type=int, default=Fig1Settings.n_episodes)
     parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
+    parser.add_argument("--normalizer-position-scale", choices=("per_frame", "shared"),
+                        default=Fig1Settings.normalizer_position_scale)
     parser.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
     parser.add_argument("--check", action="store_true", help="exit with 1 when an acceptance check fails")
     parser.add_argument("--no-progress", action="store_true")
@@ -222,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="do not train: combine the results.json of runs that split the variants (writes --out)")
     args = parser.parse_args(argv)
     settings = Fig1Settings(preset=args.preset, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                            n_episodes=args.episodes, variants=tuple(args.variants))
+                            n_episodes=args.episodes, variants=tuple(args.variants),
+                            normalizer_position_scale=args.normalizer_position_scale)
     if args.merge:
         results = merge_results(args.merge, settings)
         out = Path(args.out)
