@@ -70,7 +70,7 @@ class Fig1Settings:
     #: one thread: on a shared, loaded machine two OpenMP threads spin and run slower
     num_threads: int = 1
     #: TrainConfig.normalizer_position_scale: "per_frame" or "shared"
-    normalizer_position_scale: str = "per_frame"
+    normalizer_position_scale: str = "shared"
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_episodes <= self.val_episodes or self.val_episodes < 1:

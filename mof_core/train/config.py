@@ -48,10 +48,13 @@ class TrainConfig:
     device: str = "cpu"
     #: torch intra-op threads per process (the CI machine has 2 cores for everybody).
     num_threads: int = 2
-    #: the normalizer's position scale: "per_frame" (one isotropic scale per frame; the noise map
-    #: carries s_c/s_m) or "shared" (one scale for all frames; the noise map is orthogonal). See
-    #: mof_core.normalizer.
-    normalizer_position_scale: str = "per_frame"
+    #: the normalizer's position scale: "shared" (one isotropic scale for all frames, so the
+    #: normalized noise map is orthogonal and every expert sees unit-variance noise) or
+    #: "per_frame" (one per frame; the noise map carries s_c/s_m, which is large for a frame in
+    #: which the targets barely move). See mof_core.normalizer. Shared is the default because it
+    #: trained MoF better on the Fig. 1 data: at 1500 steps MoF-MoE 0.117 m / 0.54 rad held-out
+    #: error against 0.285 m / 1.09 rad per frame (docs/training.md).
+    normalizer_position_scale: str = "shared"
 
     def __post_init__(self) -> None:
         self.betas = (float(self.betas[0]), float(self.betas[1]))
