@@ -67,6 +67,16 @@ def _check_same_architecture(experts: Sequence[nn.Module]) -> None:
             raise ValueError(f"expert {i} does not have the same architecture as expert 0")
 
 
+
+def timesteps_per_sample(timestep: torch.Tensor | int, batch: int) -> torch.Tensor:
+    """The diffusion step of each of `batch` samples: a scalar is broadcast, (batch,) kept."""
+    k = torch.as_tensor(timestep).reshape(-1)
+    if k.numel() == 1:
+        k = k.expand(batch)
+    if k.numel() != batch:
+        raise ValueError(f"timestep must be a scalar or have one entry per sample ({batch}), got {k.numel()}")
+    return k
+
 class _Conv:
     """Stacked Conv1d weights as a linear map of im2col patches: W (E, O, C·κ), b (E, O)."""
 
@@ -294,13 +304,7 @@ class StackedUnet1D:
 
     def __call__(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None) -> torch.Tensor:
         """Same contract as `loop_unet`: timestep a scalar or one per sample (B,)."""
-        k = torch.as_tensor(timestep).reshape(-1)
-        b = sample.shape[1]
-        if k.numel() == 1:
-            k = k.expand(b)
-        if k.numel() != b:
-            raise ValueError(f"timestep must be a scalar or have one entry per sample ({b}), got {k.numel()}")
-        return self.forward(sample, self.film_per_sample(k, global_cond))
+        return self.forward(sample, self.film_per_sample(timesteps_per_sample(timestep, sample.shape[1]), global_cond))
 
 
 class StackedDiT:
@@ -411,13 +415,7 @@ class StackedDiT:
         return batched_linear(y.reshape(e, b * t, d), *w["output"]).view(e, b, t, -1)
 
     def __call__(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None) -> torch.Tensor:
-        k = torch.as_tensor(timestep).reshape(-1)
-        b = sample.shape[1]
-        if k.numel() == 1:
-            k = k.expand(b)
-        if k.numel() != b:
-            raise ValueError(f"timestep must be a scalar or have one entry per sample ({b}), got {k.numel()}")
-        return self.forward(sample, self.film_per_sample(k, global_cond))
+        return self.forward(sample, self.film_per_sample(timesteps_per_sample(timestep, sample.shape[1]), global_cond))
 
 
 class VmapExperts:
