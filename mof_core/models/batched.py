@@ -67,7 +67,6 @@ def _check_same_architecture(experts: Sequence[nn.Module]) -> None:
             raise ValueError(f"expert {i} does not have the same architecture as expert 0")
 
 
-
 def timesteps_per_sample(timestep: torch.Tensor | int, batch: int) -> torch.Tensor:
     """The diffusion step of each of `batch` samples: a scalar is broadcast, (batch,) kept."""
     k = torch.as_tensor(timestep).reshape(-1)
