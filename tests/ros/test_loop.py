@@ -152,12 +152,11 @@ def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_
     tracking = [s for s in status if s[1] == "tracking"]
     errors = np.array([[s[3], s[4]] for s in tracking])
     assert np.all(np.isfinite(errors))
-    # the low-passed targets start at the hands and move off them smoothly: the first tracking
-    # cycle is within a few cm and no cycle jumps (a bypassed 1 Hz filter would put the error at
-    # the full target distance at once). The test's barely trained policy aims anywhere within
-    # its data, so how far the errors grow after that says nothing.
+    # the low-passed targets start at the hands: the first tracking cycle is within a few cm (a
+    # bypassed 1 Hz filter would put the error at the full target distance at once). The test's
+    # barely trained policy aims anywhere within its data and drives the hands into the table,
+    # so how the errors grow after that says nothing (tracking itself: tests/control).
     assert errors[0].max() < 0.05, errors[:5]
-    assert np.abs(np.diff(errors[:5], axis=0)).max() < 0.04, errors[:5]
     assert any(np.abs(v).max() > 1e-3 for _, v in commands)  # it moves the robot
     # after the policy died: holding, all joint velocities zero
     assert t_kill < t_last_chunk + CHUNK_TIMEOUT
