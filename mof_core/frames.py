@@ -247,28 +247,29 @@ def _group_rotations(T: Any, layout: ActionLayout) -> tuple[Any, Any]:
 # ----------------------------------------------------------------------------------------------
 # The operators 𝒯 and 𝐓
 # ----------------------------------------------------------------------------------------------
-def transform_state(x: Array, T: Array, layout: ActionLayout, *, validate: bool = True) -> Array:
-    """The action-state operator ᵐ𝒯_c: positions and points R p + t, rotation columns R c,
-    grippers unchanged. x (..., horizon, dim), T = ᵐT_c (..., n, 4, 4); returns (..., horizon, dim)
-    over the broadcast leading dims. No SO(3) projection: noisy columns are transformed as vectors."""
+def _operator_inputs(x: Array, T: Array, layout: ActionLayout, validate: bool, name: str) -> tuple[Array, Array, Array]:
+    """Checked state and the per-group rotations / translations of T, in x's dtype (𝒯 and 𝐓 share this)."""
     if validate:
-        x = _check_state(x, layout, "x")
+        x = _check_state(x, layout, name)
         T = _check_transforms(T, layout, x, "T")
     if is_torch(T) and T.dtype != x.dtype:
         T = T.to(x.dtype)
     R, t = _group_rotations(T, layout)
+    return x, R, t
+
+
+def transform_state(x: Array, T: Array, layout: ActionLayout, *, validate: bool = True) -> Array:
+    """The action-state operator ᵐ𝒯_c: positions and points R p + t, rotation columns R c,
+    grippers unchanged. x (..., horizon, dim), T = ᵐT_c (..., n, 4, 4); returns (..., horizon, dim)
+    over the broadcast leading dims. No SO(3) projection: noisy columns are transformed as vectors."""
+    x, R, t = _operator_inputs(x, T, layout, validate, "x")
     return apply_vector_affine(x, layout, R, t)
 
 
 def transform_noise(eps: Array, T: Array, layout: ActionLayout, *, validate: bool = True) -> Array:
     """The noise operator ᵐ𝐓_c: like `transform_state` without the translation (ε is a difference
     of states, so it transforms as a direction). Orthogonal: ‖𝐓ε‖ = ‖ε‖, N(0, I) stays N(0, I)."""
-    if validate:
-        eps = _check_state(eps, layout, "eps")
-        T = _check_transforms(T, layout, eps, "T")
-    if is_torch(T) and T.dtype != eps.dtype:
-        T = T.to(eps.dtype)
-    R, _ = _group_rotations(T, layout)
+    eps, R, _ = _operator_inputs(eps, T, layout, validate, "eps")
     return apply_vector_affine(eps, layout, R, None)
 
 
