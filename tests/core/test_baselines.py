@@ -12,14 +12,7 @@ from mof_core.policy.config import VARIANTS, with_variant
 from mof_core.policy.mof import MoFPolicy
 from tests.core.policy_helpers import fit_normalizer, make_batch, obs_of
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():  # type: ignore[no-untyped-def]
-    """Tiny models: one intra-op thread (no OpenMP barrier waits on the shared 2-core machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def ready(cfg, seed: int = 0):  # type: ignore[no-untyped-def]

@@ -11,14 +11,7 @@ from mof_core.models.batched import StackedUnet1D, VmapExperts, _ConvTranspose, 
 from mof_core.models.dit import DiTDenoiser
 from mof_core.models.unet1d import ConditionalUnet1D
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():  # type: ignore[no-untyped-def]
-    """Tiny models: one intra-op thread (no OpenMP barrier waits on the shared 2-core machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def experts(n: int = 4, seed: int = 0, **kw: object) -> list[ConditionalUnet1D]:

@@ -8,14 +8,7 @@ import torch
 from mof_core.diffusion import fused_sample, inference_timesteps, make_scheduler, sample_training_noise
 from mof_core.policy.config import SchedulerConfig
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():  # type: ignore[no-untyped-def]
-    """Tiny models: one intra-op thread (no OpenMP barrier waits on the shared 2-core machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_scheduler_settings_of_the_paper() -> None:

@@ -7,14 +7,7 @@ import torch
 
 from mof_core.models.dit import DiTDenoiser
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():  # type: ignore[no-untyped-def]
-    """Tiny models: one intra-op thread (no OpenMP barrier waits on the shared 2-core machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def dit(**kw: object) -> DiTDenoiser:

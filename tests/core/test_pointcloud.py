@@ -7,13 +7,7 @@ import torch
 
 from mof_core.models.pointcloud import PointNetEncoder, sample_points
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():  # type: ignore[no-untyped-def]
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_pointnet_is_invariant_to_the_order_of_points() -> None:

@@ -13,14 +13,7 @@ from mof_core.policy.config import PRESETS, VARIANTS, with_variant
 from mof_core.rotation import col6_to_matrix
 from tests.core.policy_helpers import fit_normalizer, make_batch, obs_of, random_poses
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():  # type: ignore[no-untyped-def]
-    """Tiny models: one intra-op thread (no OpenMP barrier waits on the shared 2-core machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def perturb_(policy: torch.nn.Module, std: float = 0.05, seed: int = 0) -> torch.nn.Module:
