@@ -16,10 +16,21 @@ Why a scalar s_m: for a frame change ᵐT_c = (R, t) the normalized operators ar
 still affine / linear and exact, and noise ε̃_c ~ N(0, I) becomes N(0, k² I) on positions and
 N(0, I) elsewhere: isotropic within every 3-vector. A per-axis scale diag(σ) would give
 diag(σ_m)⁻¹ R diag(σ_c) ε — an anisotropic, frame-dependent covariance. The factor k is the
-price of a unit-range input for every expert; ``position_scale_mode="shared"`` (one s for all
-frames, k = 1) makes the normalized noise operator orthogonal instead. Every expert denoises the
-same physical noisy action, so the signal-to-noise ratio of each frame is the canonical one
-either way; the per-frame scale only conditions each network's input and output.
+price of a unit-range input for every expert; one s for all frames (k = 1) makes the normalized
+noise operator orthogonal instead. Every expert denoises the same physical noisy action, so the
+signal-to-noise ratio of each frame is the canonical one in every mode; the per-frame scale only
+conditions each network's input and output. What the mode does change is the physical size of
+the diffusion noise, s_c · N(0, I) on positions (metres): the canonical frame's scale sets it.
+
+    position_scale_mode   s_m                          k       physical noise (positions)
+    "per_frame"           frame m's own half-range      s_c/s_m  s_c
+    "shared"              max over the fitted frames    1        max_m s_m
+    "canonical"           the canonical frame's s_c     1        s_c
+
+"canonical" is the one under which MoF with canonical frame c runs exactly the diffusion process
+of a single-frame DP in c (same noise, same normalized canonical data in [−1, 1]), so comparing
+them compares the frames and not two noise levels; "shared" adds noise as large as the widest
+frame's range whichever frame is canonical (measured in docs/training.md, Fig. 1).
 
 `NormalizedFrameOps` maps normalized canonical states / noise to normalized expert-frame states /
 noise and back, exactly (the policy's hot path), for one expert or a stack of experts.
@@ -55,7 +66,16 @@ from mof_core.frames import (
 from mof_core.rotation import Array, as_array, check_finite, is_torch
 
 SCHEMA_VERSION = 1
+POSITION_SCALE_MODES = ("per_frame", "shared", "canonical")
 _METADATA_KEY = "mof_frame_normalizer"
+
+
+def _check_scale_mode(mode: str, canonical: str | None, frames: Any) -> None:
+    if mode not in POSITION_SCALE_MODES:
+        raise ValueError(f"position_scale_mode must be one of {POSITION_SCALE_MODES}, got {mode!r}")
+    if mode == "canonical" and canonical not in frames:
+        raise ValueError(f"position_scale_mode 'canonical' needs canonical= one of the fitted frames "
+                         f"({', '.join(frames)}), got {canonical!r}")
 
 
 def _positions(x: np.ndarray, layout: ActionLayout) -> np.ndarray:
@@ -133,6 +153,7 @@ class FrameNormalizer:
         min_position_scale: float = 1e-2,
         min_gripper_scale: float = 1e-4,
         position_scale_mode: str = "per_frame",
+        canonical: str | None = None,
     ) -> FrameNormalizer:
         """Fit from actions already expressed in each frame: {frame: (..., dim)}.
 
@@ -140,9 +161,10 @@ class FrameNormalizer:
         over all groups and axes of frame m (so every position lands in [−1, 1]), at least
         `min_position_scale`. Grippers map their [min, max] onto [−1, 1] (constant channels get
         scale 1 — no information to stretch — clamped below by `min_gripper_scale`).
+        ``position_scale_mode`` "shared" / "canonical" then replace every s_m by the largest one /
+        by the scale of frame ``canonical`` (see the module docstring).
         """
-        if position_scale_mode not in ("per_frame", "shared"):
-            raise ValueError(f"position_scale_mode must be 'per_frame' or 'shared', got {position_scale_mode!r}")
+        _check_scale_mode(position_scale_mode, canonical, actions_by_frame)
         if not actions_by_frame:
             raise ValueError("actions_by_frame is empty")
         lo_hi: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -161,7 +183,8 @@ class FrameNormalizer:
                 lo, hi = flat[:, gc].min(axis=0), flat[:, gc].max(axis=0)
                 g_lo = lo if g_lo is None else np.minimum(g_lo, lo)
                 g_hi = hi if g_hi is None else np.maximum(g_hi, hi)
-        return cls._from_ranges(layout, lo_hi, g_lo, g_hi, min_position_scale, min_gripper_scale, position_scale_mode)
+        return cls._from_ranges(layout, lo_hi, g_lo, g_hi, min_position_scale, min_gripper_scale, position_scale_mode,
+                                canonical)
 
     @classmethod
     def fit_from_chunks(
@@ -176,6 +199,7 @@ class FrameNormalizer:
         min_position_scale: float = 1e-2,
         min_gripper_scale: float = 1e-4,
         position_scale_mode: str = "per_frame",
+        canonical: str | None = None,
         progress: bool = False,
     ) -> FrameNormalizer:
         """Fit from training chunks in the base frame of their newest observation step:
@@ -196,6 +220,7 @@ class FrameNormalizer:
         for m in frames:
             if m not in FRAME_NAMES:
                 raise ValueError(f"unknown frame {m!r}; known: {', '.join(FRAME_NAMES)}")
+        _check_scale_mode(position_scale_mode, canonical, frames)
         lo_hi: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         N = actions.shape[0]
         starts = range(0, N, batch_size)
@@ -212,7 +237,8 @@ class FrameNormalizer:
         flat = actions.reshape(-1, layout.dim)
         g_lo = flat[:, gc].min(axis=0) if gc else None
         g_hi = flat[:, gc].max(axis=0) if gc else None
-        return cls._from_ranges(layout, lo_hi, g_lo, g_hi, min_position_scale, min_gripper_scale, position_scale_mode)
+        return cls._from_ranges(layout, lo_hi, g_lo, g_hi, min_position_scale, min_gripper_scale, position_scale_mode,
+                                canonical)
 
     @classmethod
     def _from_ranges(
@@ -224,14 +250,17 @@ class FrameNormalizer:
         min_position_scale: float,
         min_gripper_scale: float,
         mode: str,
+        canonical: str | None = None,
     ) -> FrameNormalizer:
         if not (min_position_scale > 0 and min_gripper_scale > 0):
             raise ValueError("min_position_scale and min_gripper_scale must be > 0")
         offsets = {m: (hi + lo) / 2 for m, (lo, hi) in lo_hi.items()}
         scales = {m: max(float(((hi - lo) / 2).max()), min_position_scale) for m, (lo, hi) in lo_hi.items()}
         if mode == "shared":
-            s = max(scales.values())
-            scales = dict.fromkeys(scales, s)
+            scales = dict.fromkeys(scales, max(scales.values()))
+        elif mode == "canonical":
+            assert canonical is not None  # _check_scale_mode
+            scales = dict.fromkeys(scales, scales[canonical])
         if g_lo is None or g_hi is None:
             g_off, g_scale = np.zeros(0), np.ones(0)
         else:
@@ -239,6 +268,14 @@ class FrameNormalizer:
             half = (g_hi - g_lo) / 2
             g_scale = np.where(half > min_gripper_scale, half, np.where(half > 0, min_gripper_scale, 1.0))
         return cls(layout, scales, offsets, g_off, g_scale)
+
+    def with_position_scale(self, scale: float) -> FrameNormalizer:
+        """A copy with s_m = ``scale`` (metres) in every frame, offsets and grippers unchanged:
+        runs at one chosen physical noise level (the scale sets it, see the module docstring).
+        Positions outside ±scale of the offsets normalize outside [−1, 1]."""
+        return FrameNormalizer(self.layout, dict.fromkeys(self.position_scale, float(scale)),
+                               {m: o.copy() for m, o in self.position_offset.items()},
+                               self.gripper_offset.copy(), self.gripper_scale.copy())
 
     # ------------------------------------------------------------------ per-channel affine maps
     def channel_affine(self, frame: str) -> tuple[np.ndarray, np.ndarray]:

@@ -38,8 +38,10 @@ def fit_normalizer(
     max_samples: int | None = None,
     position_scale_mode: str = "per_frame",
     progress: bool = False,
+    canonical: str | None = None,
 ) -> FrameNormalizer:
-    """The FrameNormalizer of the sampler's chunks in every frame of ``frames``."""
+    """The FrameNormalizer of the sampler's chunks in every frame of ``frames`` (``canonical``:
+    the policy's canonical frame, needed by ``position_scale_mode="canonical"``)."""
     frames = tuple(dict.fromkeys(frames))  # unique, in order
     if not frames:
         raise ValueError("fit_normalizer needs at least one frame")
@@ -55,7 +57,7 @@ def fit_normalizer(
     actions = sampler.actions_in_base_frame(idx).astype(np.float64)
     return FrameNormalizer.fit_from_chunks(
         sampler.layout, actions, ee_left, ee_right, frames,
-        position_scale_mode=position_scale_mode, progress=progress,
+        position_scale_mode=position_scale_mode, canonical=canonical, progress=progress,
     )
 
 

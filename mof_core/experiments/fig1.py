@@ -1,6 +1,6 @@
 """The acceptance experiment of the paper's Fig. 1: which action frame makes the task easy?
 
-    python -m mof_core.experiments.fig1 --out /tmp/fig1 [--steps 1500] [--json] [--check]
+    python -m mof_core.experiments.fig1 --out /tmp/fig1 [--steps 3000] [--json] [--check]
 
 On the synthetic dataset of `mof_core.data.synthetic` (two arms; targets fixed in the left EE
 frame while the EE poses are spread in the base frame) every variant below is trained with the
@@ -10,9 +10,21 @@ same data, seed, number of steps and hyperparameters through the same code as ``
 position error in m, rotation error in rad, of the predicted chunk vs the demonstration).
 
 Variants: ``dp_base`` (single-frame DP in the base frame), ``dp_left`` (in the left EE frame),
-``mof_moe`` (MoF, learned router), ``mof_ensemble`` (MoF, uniform weights) and
-``mof_ensemble+ortho_proj`` (MoF-Ensemble with the orthogonal projection of noisy rotations
-before each frame change: the paper's Table 3 ablation that collapses).
+``mof_moe+canonical_left`` (MoF, learned router), ``mof_ensemble+canonical_left`` (MoF, uniform
+weights) and ``mof_ensemble+canonical_left+ortho_proj`` (MoF-Ensemble with the orthogonal
+projection of noisy rotations before each frame change: the paper's Table 3 ablation that
+collapses). Any ``NAME:VARIANT`` of `named_config` is accepted (``mof_moe`` is MoF with the
+paper's sim canonical frame, base_rel), and ``VARIANT@scale_of_<frame>`` trains VARIANT with every
+position scale fixed to the one fitted in <frame> (``train.normalizer_position_scale_m``).
+
+Why the MoF variants use the left frame as canonical: the diffusion noise on positions is
+N(0, s_c²) in metres, with s_c the canonical frame's position scale (mof_core.normalizer,
+mode "canonical"). A single-frame DP in the left frame has the left frame's s (0.14 m here), MoF
+with the base_rel canonical the base_rel one (0.29 m), so comparing those two compares two noise
+levels as well as the frames (``dp_left@scale_of_base_rel`` measures it). With the left canonical
+MoF runs dp_left's diffusion process exactly, all four experts included (base_rel too), and the
+comparison is of the frames alone. The paper's canonical ablation (Table 3: any canonical within
+2.5 points) and its real-robot config (left canonical) make this a choice, not a tuning.
 
 Model: the ``tiny`` policy preset (horizon 8, DDIM 20 train / 4 inference steps) with a wider
 two-level U-Net (``FIG1_UNET``, [64, 128]): sized so that five variants train in about 20 min on
@@ -20,11 +32,12 @@ this shared 2-core CPU. The variants can be split over processes (``--variants``
 results combined with ``--merge DIR DIR``.
 
 Acceptance (printed, and the exit code with ``--check``), on the position error e and the
-rotation error ρ:
+rotation error ρ, MoF meaning the variants with canonical ``mof_canonical``:
 
     e(dp_left) < left_margin · e(dp_base)                            left clearly beats base
-    e(mof_moe), e(mof_ensemble) ≤ (1 + tolerance) · min(e(dp_left), e(dp_base))
-    ρ(mof_ensemble+ortho_proj) > ortho_margin · ρ(mof_ensemble)      the projection hurts
+    e(MoF-MoE), e(MoF-Ensemble) ≤ (1 + tolerance) · min(e(dp_left), e(dp_base)), and the same
+        for ρ                                                        MoF at least the best single
+    ρ(MoF-Ensemble+ortho_proj) > ortho_margin · ρ(MoF-Ensemble)      the projection hurts
 
 Writes ``results.json`` and a bar chart ``fig1.png`` into ``--out``.
 """
@@ -39,7 +52,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-DEFAULT_VARIANTS = ("dp_base", "dp_left", "mof_moe", "mof_ensemble", "mof_ensemble+ortho_proj")
+from mof_core.train.config import POSITION_SCALE_MODES
+
+DEFAULT_VARIANTS = ("dp_base", "dp_left", "mof_moe+canonical_left", "mof_ensemble+canonical_left",
+                    "mof_ensemble+canonical_left+ortho_proj")
+SCALE_OF = "@scale_of_"
 #: low-dimensional observations (no images); base_pose is left out: the task does not depend on
 #: where the base stands in the odometry frame.
 LOWDIM_KEYS = ["ee_left", "ee_right", "gripper"]
@@ -51,7 +68,7 @@ class Fig1Settings:
     """What one run of the experiment uses (all variants share it)."""
 
     preset: str = "tiny"
-    steps: int = 1500
+    steps: int = 3000
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 50
@@ -65,12 +82,14 @@ class Fig1Settings:
     #: resolution, and Diffusion Policy's U-Net drops the full-resolution skip): two wider levels
     policy_overrides: dict[str, Any] = field(default_factory=lambda: {"unet": dict(FIG1_UNET)})
     left_margin: float = 0.7
+    #: the canonical frame of the MoF variants the acceptance reads (see the module docstring)
+    mof_canonical: str = "left"
     tolerance: float = 0.15
     ortho_margin: float = 1.5
     #: one thread: on a shared, loaded machine two OpenMP threads spin and run slower
     num_threads: int = 1
-    #: TrainConfig.normalizer_position_scale: "per_frame" or "shared"
-    normalizer_position_scale: str = "shared"
+    #: TrainConfig.normalizer_position_scale: "canonical", "shared" or "per_frame"
+    normalizer_position_scale: str = "canonical"
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_episodes <= self.val_episodes or self.val_episodes < 1:
@@ -78,17 +97,30 @@ class Fig1Settings:
         self.variants = tuple(self.variants)
         if not self.variants:
             raise ValueError("no variants to run")
+        from mof_core.frames import FRAME_NAMES
+
+        if self.mof_canonical not in FRAME_NAMES:
+            raise ValueError(f"mof_canonical must be one of {FRAME_NAMES}, got {self.mof_canonical!r}")
+        for v in self.variants:
+            if SCALE_OF in v and v.split(SCALE_OF, 1)[1] not in FRAME_NAMES:
+                raise ValueError(f"variant {v!r}: {SCALE_OF}<frame> needs one of {FRAME_NAMES}")
 
 
-def run_config_for(settings: Fig1Settings, variant: str) -> Any:
+def mof_variant(settings: Fig1Settings, base: str) -> str:
+    """The name of MoF variant ``base`` (mof_moe, mof_ensemble…) with the settings' canonical."""
+    return base if settings.mof_canonical == "base_rel" else f"{base}+canonical_{settings.mof_canonical}"
+
+
+def run_config_for(settings: Fig1Settings, variant: str, position_scale_m: float | None = None) -> Any:
     from mof_core.train.config import RunConfig, TrainConfig, named_config
 
-    d = named_config(f"{settings.preset}:{variant}")
+    d = named_config(f"{settings.preset}:{variant.partition('@')[0]}")
     policy = {**d["policy"], "lowdim_keys": LOWDIM_KEYS, **settings.policy_overrides}
     train = TrainConfig(steps=settings.steps, batch_size=settings.batch_size, lr=settings.lr,
                         warmup_steps=settings.warmup_steps, seed=settings.seed, val_episodes=settings.val_episodes,
                         log_every=max(1, settings.steps // 10), num_threads=settings.num_threads,
-                        normalizer_position_scale=settings.normalizer_position_scale)
+                        normalizer_position_scale=settings.normalizer_position_scale,
+                        normalizer_position_scale_m=position_scale_m)
     return RunConfig(policy=policy, train=train, name=f"fig1:{variant}")
 
 
@@ -97,6 +129,7 @@ def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = Tru
     import torch
 
     from mof_core.data.sampler import SequenceSampler
+    from mof_core.data.stats import fit_normalizer
     from mof_core.data.store import EpisodeStore
     from mof_core.data.synthetic import Fig1DatasetConfig, make_fig1_store
     from mof_core.train.action_error import evaluate_action_error, window_indices
@@ -114,10 +147,16 @@ def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = Tru
     _, val_eps = split_episodes(store.n_episodes, settings.val_episodes)
     results: dict[str, Any] = {"settings": {k: v for k, v in settings.__dict__.items()}, "variants": {}}
     for variant in settings.variants:
-        run = run_config_for(settings, variant)
+        scale_m = None
+        if SCALE_OF in variant:
+            frame = variant.split(SCALE_OF, 1)[1]
+            probe = prepare_training(run_config_for(settings, variant.partition("@")[0]), store, progress=False)
+            scale_m = fit_normalizer(probe.sampler, [frame]).position_scale[frame]
+        run = run_config_for(settings, variant, scale_m)
         t0 = time.monotonic()
         setup = prepare_training(run, store, progress=False)
-        trained = train(setup.policy, setup.sampler, setup.normalizer, run, out / variant.replace("+", "_"),
+        trained = train(setup.policy, setup.sampler, setup.normalizer, run,
+                        out / variant.replace("+", "_").replace("@", "_"),
                         progress=progress)
         train_s = time.monotonic() - t0
         policy = load_policy(trained.checkpoint, "cpu")  # what `mof eval` and the policy node load
@@ -127,6 +166,7 @@ def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = Tru
         err = evaluate_action_error(policy, sampler, window_indices(len(sampler), settings.eval_windows),
                                     seed=settings.seed)
         results["variants"][variant] = {**err.to_dict(), "final_loss": trained.final_loss, "train_s": round(train_s, 1),
+                                        "position_scale_m": setup.normalizer.position_scale[setup.policy_config.canonical],
                                         "checkpoint": str(trained.checkpoint)}
         # results so far survive an interrupted run; one line per variant on stderr
         (out / "results.json").write_text(json.dumps(results, indent=2))
@@ -158,21 +198,24 @@ def merge_results(paths: list[str | Path], settings: Fig1Settings) -> dict[str, 
 def acceptance(variants: dict[str, dict[str, Any]], settings: Fig1Settings) -> dict[str, Any]:
     """The three checks of the module docstring (where the variants they compare ran).
 
-    Position error for the frame comparisons; rotation error for the projection ablation: the
+    Position and rotation error for the frame comparisons; rotation error for the projection ablation: the
     projection replaces the noisy rotation columns before the frame change, positions are
     transformed with the (clean) EE poses either way, so it is the rotations it destroys.
     """
     e = {k: v["position_error_m"] for k, v in variants.items()}
     r = {k: v.get("rotation_error_rad", float("nan")) for k, v in variants.items()}
     checks: dict[str, Any] = {}
+    ensemble = mof_variant(settings, "mof_ensemble")
     if "dp_left" in e and "dp_base" in e:
         checks["left_beats_base"] = e["dp_left"] < settings.left_margin * e["dp_base"]
-        best = min(e["dp_left"], e["dp_base"])
+        best_e, best_r = min(e["dp_left"], e["dp_base"]), min(r["dp_left"], r["dp_base"])
         for mof in ("mof_moe", "mof_ensemble"):
-            if mof in e:
-                checks[f"{mof}_at_least_best_single"] = e[mof] <= (1 + settings.tolerance) * best
-    if "mof_ensemble" in r and "mof_ensemble+ortho_proj" in r:
-        checks["ortho_proj_hurts_ensemble"] = r["mof_ensemble+ortho_proj"] > settings.ortho_margin * r["mof_ensemble"]
+            name = mof_variant(settings, mof)
+            if name in e:
+                checks[f"{mof}_at_least_best_single"] = bool(e[name] <= (1 + settings.tolerance) * best_e
+                                                             and r[name] <= (1 + settings.tolerance) * best_r)
+    if ensemble in r and f"{ensemble}+ortho_proj" in r:
+        checks["ortho_proj_hurts_ensemble"] = r[f"{ensemble}+ortho_proj"] > settings.ortho_margin * r[ensemble]
     checks["all"] = bool(checks) and all(checks.values())  # no check ran: nothing was shown
     return checks
 
@@ -200,10 +243,11 @@ def bar_chart(results: dict[str, Any], path: Path) -> None:
 
 
 def format_table(results: dict[str, Any]) -> str:
-    lines = [f"{'variant':>26} | {'position (m)':>12} | {'rotation (rad)':>14} | {'train s':>7}"]
+    w = max([26, *(len(n) for n in results["variants"])])
+    lines = [f"{'variant':>{w}} | {'position (m)':>12} | {'rotation (rad)':>14} | {'train s':>7}"]
     lines.append("-" * len(lines[0]))
     for name, r in results["variants"].items():
-        lines.append(f"{name:>26} | {r['position_error_m']:12.4f} | {r['rotation_error_rad']:14.4f} | {r['train_s']:7.0f}")
+        lines.append(f"{name:>{w}} | {r['position_error_m']:12.4f} | {r['rotation_error_rad']:14.4f} | {r['train_s']:7.0f}")
     lines.append("acceptance: " + ", ".join(f"{k}={v}" for k, v in results["acceptance"].items()))
     return "\n".join(lines)
 
@@ -218,7 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=Fig1Settings.seed)
     parser.add_argument("--episodes", type=int, default=Fig1Settings.n_episodes)
     parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
-    parser.add_argument("--normalizer-position-scale", choices=("per_frame", "shared"),
+    parser.add_argument("--mof-canonical", default=Fig1Settings.mof_canonical,
+                        help="canonical frame of the MoF variants the acceptance checks (default: left)")
+    parser.add_argument("--normalizer-position-scale", choices=POSITION_SCALE_MODES,
                         default=Fig1Settings.normalizer_position_scale)
     parser.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
     parser.add_argument("--check", action="store_true", help="exit with 1 when an acceptance check fails")
@@ -228,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     settings = Fig1Settings(preset=args.preset, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                             n_episodes=args.episodes, variants=tuple(args.variants),
-                            normalizer_position_scale=args.normalizer_position_scale)
+                            normalizer_position_scale=args.normalizer_position_scale, mof_canonical=args.mof_canonical)
     if args.merge:
         results = merge_results(args.merge, settings)
         out = Path(args.out)

@@ -29,6 +29,7 @@ give the same result.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -54,6 +55,23 @@ from mof_core.policy.config import PolicyConfig
 from mof_core.policy.outputs import PolicyOutput
 
 EXECUTIONS = ("batched", "loop")
+
+
+@dataclass
+class DenoisingTerms:
+    """What one training-style noising gives (`MoFPolicy.denoising_terms`), normalized units:
+    eps (B, H, D) the canonical noise, k (B,) the steps, expert_noise (E, B, H, D) every expert's
+    prediction in its frame, expert_noise_canonical the same mapped to the canonical frame,
+    weights (B, E), fused (B, H, D) = Σ_e w_e expert_noise_canonical[e], expert_targets
+    (E, B, H, D) the canonical noise in every expert's frame (the auxiliary targets)."""
+
+    eps: torch.Tensor
+    k: torch.Tensor
+    expert_noise: torch.Tensor
+    expert_noise_canonical: torch.Tensor
+    weights: torch.Tensor
+    fused: torch.Tensor
+    expert_targets: torch.Tensor
 
 
 def unique_expert_names(frames: tuple[str, ...]) -> tuple[str, ...]:
@@ -195,14 +213,12 @@ class MoFPolicy(nn.Module):
             raise ValueError("batch['action'] contains NaN or inf")
         return action
 
-    def compute_loss(
+    def denoising_terms(
         self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: str = "loop"
-    ) -> dict[str, torch.Tensor]:
-        """{loss, loss_mix, loss_aux} for a batch of observation windows and raw base-frame chunks.
-
-        Training runs the experts as the loop by default: with a training batch the products are
-        no longer skinny, and on this CPU the loop's forward + backward measured faster (small
-        preset, batch 64: 0.52 s vs 0.66 s per step) than stacking the weights every step."""
+    ) -> DenoisingTerms:
+        """One training-style noising of a batch (x0 in the canonical frame, ε ~ N(0, I), k ~ U)
+        and every prediction the losses compare: what `compute_loss` and the per-expert error
+        analysis (`mof_core.analysis.expert_errors`) both read."""
         ops = self._require_ops()
         if "action" not in batch:
             raise ValueError("batch has no 'action'")
@@ -213,17 +229,27 @@ class MoFPolicy(nn.Module):
         plan = ops.plan(T_experts, self.frames)
         x0 = self._normalizer.normalize(transform_state(action, T_canonical, self.layout, validate=False), self.canonical, validate=False)  # type: ignore[union-attr]
         x_k, eps, k = sample_training_noise(self.scheduler, x0, generator)
-        x_m = self._expert_inputs(x_k, plan)
-        eps_m = self.expert_predictions(x_m, k, cond, execution)
+        eps_m = self.expert_predictions(self._expert_inputs(x_k, plan), k, cond, execution)
         eps_c = plan.noises_to_canonical(eps_m)
         w = self._weights(router_cond, k, x0)
         fused = torch.einsum("be,ebhd->bhd", w, eps_c)
-        loss_mix = F.mse_loss(fused, eps)
+        return DenoisingTerms(eps=eps, k=k, expert_noise=eps_m, expert_noise_canonical=eps_c, weights=w, fused=fused,
+                              expert_targets=plan.noises_to_experts(eps))
+
+    def compute_loss(
+        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: str = "loop"
+    ) -> dict[str, torch.Tensor]:
+        """{loss, loss_mix, loss_aux} for a batch of observation windows and raw base-frame chunks.
+
+        Training runs the experts as the loop by default: with a training batch the products are
+        no longer skinny, and on this CPU the loop's forward + backward measured faster (small
+        preset, batch 64: 0.52 s vs 0.66 s per step) than stacking the weights every step."""
+        t = self.denoising_terms(batch, generator, execution)
+        loss_mix = F.mse_loss(t.fused, t.eps)
         if self.config.lambda_aux > 0:
-            target_m = plan.noises_to_experts(eps)
-            loss_aux = ((eps_m - target_m) ** 2).mean(dim=(1, 2, 3)).sum()
+            loss_aux = ((t.expert_noise - t.expert_targets) ** 2).mean(dim=(1, 2, 3)).sum()
         else:
-            loss_aux = torch.zeros((), device=x0.device)
+            loss_aux = torch.zeros((), device=t.eps.device)
         return {"loss": loss_mix + self.config.lambda_aux * loss_aux, "loss_mix": loss_mix, "loss_aux": loss_aux}
 
     # ------------------------------------------------------------------ inference

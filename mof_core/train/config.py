@@ -17,6 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+#: = mof_core.normalizer.POSITION_SCALE_MODES (spelled out: importing the normalizer pulls in
+#: torch, and the config is read by commands that never need it; a test keeps the two equal)
+POSITION_SCALE_MODES = ("per_frame", "shared", "canonical")
+
 
 @dataclass
 class TrainConfig:
@@ -48,13 +52,17 @@ class TrainConfig:
     device: str = "cpu"
     #: torch intra-op threads per process (the CI machine has 2 cores for everybody).
     num_threads: int = 2
-    #: the normalizer's position scale: "shared" (one isotropic scale for all frames, so the
-    #: normalized noise map is orthogonal and every expert sees unit-variance noise) or
-    #: "per_frame" (one per frame; the noise map carries s_c/s_m, which is large for a frame in
-    #: which the targets barely move). See mof_core.normalizer. Shared is the default because it
-    #: trained MoF better on the Fig. 1 data: at 1500 steps MoF-MoE 0.117 m / 0.54 rad held-out
-    #: error against 0.285 m / 1.09 rad per frame (docs/training.md).
-    normalizer_position_scale: str = "shared"
+    #: the normalizer's position scale (mof_core.normalizer): "canonical" (every frame gets the
+    #: canonical frame's scale: the normalized noise map is orthogonal, every expert sees
+    #: unit-variance noise, and the diffusion noise in metres is that of a single-frame DP in the
+    #: canonical frame), "shared" (the largest frame's scale everywhere) or "per_frame" (one per
+    #: frame; the noise map carries s_c/s_m, large for a frame in which the targets barely move).
+    #: Measured on the Fig. 1 data (docs/training.md): per_frame trained MoF worst; with the base_rel
+    #: canonical, canonical = shared.
+    normalizer_position_scale: str = "canonical"
+    #: fix s_m of every frame to this many metres instead of the fitted one (None: fitted); for
+    #: comparisons at one physical noise level (the Fig. 1 experiment's ``@scale_of_<frame>``).
+    normalizer_position_scale_m: float | None = None
 
     def __post_init__(self) -> None:
         self.betas = (float(self.betas[0]), float(self.betas[1]))
@@ -80,9 +88,16 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.ema_max_decay must lie in [0, 1), got {self.ema_max_decay}")
         if self.ema_power <= 0:
             raise ValueError(f"TrainConfig.ema_power must be > 0, got {self.ema_power}")
-        if self.normalizer_position_scale not in ("per_frame", "shared"):
-            raise ValueError("TrainConfig.normalizer_position_scale must be 'per_frame' or 'shared', "
+        if self.normalizer_position_scale not in POSITION_SCALE_MODES:
+            raise ValueError(f"TrainConfig.normalizer_position_scale must be one of {POSITION_SCALE_MODES}, "
                              f"got {self.normalizer_position_scale!r}")
+        if self.normalizer_position_scale_m is not None:
+            v = self.normalizer_position_scale_m
+            if not (isinstance(v, int | float) and not isinstance(v, bool) and v > 0
+                    and float(self.normalizer_position_scale_m) < float("inf")):
+                raise ValueError("TrainConfig.normalizer_position_scale_m must be None or a finite number > 0, "
+                                 f"got {self.normalizer_position_scale_m!r}")
+            self.normalizer_position_scale_m = float(self.normalizer_position_scale_m)
         if not isinstance(self.device, str) or not self.device:
             raise ValueError(f"TrainConfig.device must be a device string, got {self.device!r}")
 

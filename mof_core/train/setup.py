@@ -78,7 +78,9 @@ def prepare_training(run_config: RunConfig, store: EpisodeStore, resume: LoadedC
     else:
         normalizer = fit_normalizer(sampler, policy_config.frames_needed, max_samples=max_normalizer_samples,
                                     position_scale_mode=run_config.train.normalizer_position_scale,
-                                    progress=progress)
+                                    canonical=policy_config.canonical, progress=progress)
+        if run_config.train.normalizer_position_scale_m is not None:
+            normalizer = normalizer.with_position_scale(run_config.train.normalizer_position_scale_m)
     torch.manual_seed(run_config.train.seed)  # the initial weights depend on the seed only
     policy = build_policy_from_config(policy_config.to_dict())
     policy.set_normalizer(normalizer)  # type: ignore[operator]

@@ -46,10 +46,10 @@ def dataset(rng: np.random.Generator, layout: ActionLayout, n: int = 64, horizon
     return x, ee_l, ee_r
 
 
-def fitted(seed: int, layout: ActionLayout, mode: str = "per_frame"):  # type: ignore[no-untyped-def]
+def fitted(seed: int, layout: ActionLayout, mode: str = "per_frame", canonical: str | None = None):  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(seed)
     x, ee_l, ee_r = dataset(rng, layout)
-    nz = FrameNormalizer.fit_from_chunks(layout, x, ee_l, ee_r, EXPERTS, position_scale_mode=mode)
+    nz = FrameNormalizer.fit_from_chunks(layout, x, ee_l, ee_r, EXPERTS, position_scale_mode=mode, canonical=canonical)
     return rng, x, ee_l, ee_r, nz
 
 
@@ -107,11 +107,11 @@ def test_normalize_round_trip(seed: int, layout: ActionLayout) -> None:
 
 # ------------------------------------------------------------------ exactness in normalized space
 @SETTINGS
-@given(seeds, layouts, st.sampled_from(fr.FRAME_NAMES[1:]), st.sampled_from(["per_frame", "shared"]))
+@given(seeds, layouts, st.sampled_from(fr.FRAME_NAMES[1:]), st.sampled_from(["per_frame", "shared", "canonical"]))
 def test_normalization_commutes_with_the_transforms(seed: int, layout: ActionLayout, canonical: str, mode: str) -> None:
     """ops.state_to_expert = N_m ∘ 𝒯 ∘ N_c⁻¹ and ops.noise_to_expert(ε̃) = the difference of two
     normalized states, on noisy (non-SO(3)) states; the *_to_canonical maps invert them."""
-    rng, _, ee_l, ee_r, nz = fitted(seed, layout, mode)
+    rng, _, ee_l, ee_r, nz = fitted(seed, layout, mode, canonical if mode == "canonical" else None)
     ops = NormalizedFrameOps(nz, canonical)
     xc = rng.normal(size=(5, 16, layout.dim))
     eps = rng.normal(size=(5, 16, layout.dim))
@@ -128,12 +128,42 @@ def test_normalization_commutes_with_the_transforms(seed: int, layout: ActionLay
         np.testing.assert_allclose(ops.noise_to_canonical(en, T, m), eps, atol=1e-11)
 
 
+def test_position_scale_modes() -> None:
+    """per_frame: each frame's own half-range; shared: the largest of them in every frame;
+    canonical: the canonical frame's own one in every frame, so the canonical data fill [−1, 1]
+    exactly as in a single-frame fit of that frame (same offsets, same scale)."""
+    from mof_core.normalizer import POSITION_SCALE_MODES
+    from mof_core.train.config import POSITION_SCALE_MODES as CONFIG_MODES
+
+    assert CONFIG_MODES == POSITION_SCALE_MODES
+    layout = ActionLayout.bimanual()
+    *_, own = fitted(4, layout, "per_frame")
+    *_, shared = fitted(4, layout, "shared")
+    assert len({round(v, 12) for v in own.position_scale.values()}) == len(EXPERTS)  # they differ here
+    for c in EXPERTS:
+        _, x, ee_l, ee_r, nz = fitted(4, layout, "canonical", c)
+        single = FrameNormalizer.fit_from_chunks(layout, x, ee_l, ee_r, [c])
+        for m in EXPERTS:
+            assert nz.position_scale[m] == own.position_scale[c] == single.position_scale[c]
+            assert shared.position_scale[m] == max(own.position_scale.values())
+            np.testing.assert_array_equal(nz.position_offset[m], own.position_offset[m])  # offsets stay per frame
+        xc = nz.normalize(fr.action_to_frame(x, c, ee_l, ee_r, layout), c)
+        np.testing.assert_allclose(xc, single.normalize(fr.action_to_frame(x, c, ee_l, ee_r, layout), c), atol=1e-12)
+    with pytest.raises(ValueError, match="needs canonical"):
+        fitted(4, layout, "canonical")
+    with pytest.raises(ValueError, match="needs canonical"):
+        FrameNormalizer.fit_from_chunks(layout, x, ee_l, ee_r, ["left", "right"], position_scale_mode="canonical",
+                                        canonical="base_rel")
+    with pytest.raises(ValueError, match="position_scale_mode"):
+        fitted(4, layout, "per_axis")
+
+
 def test_normalized_noise_operator_is_isotropic_per_vector() -> None:
     """The matrix A of the normalized noise map satisfies A Aᵀ = diag(k² on positions, 1 elsewhere),
     k = s_c/s_m: N(0, I) stays isotropic within every 3-vector; with a shared scale A is orthogonal."""
     layout = ActionLayout.real()
-    for mode in ("per_frame", "shared"):
-        _, _, ee_l, ee_r, nz = fitted(2, layout, mode)
+    for mode in ("per_frame", "shared", "canonical"):
+        _, _, ee_l, ee_r, nz = fitted(2, layout, mode, "base_rel" if mode == "canonical" else None)
         ops = NormalizedFrameOps(nz, "base_rel")
         for m in EXPERTS:
             T = fr.canonical_to_expert("base_rel", m, ee_l[0], ee_r[0], layout)
@@ -143,7 +173,7 @@ def test_normalized_noise_operator_is_isotropic_per_vector() -> None:
             for s in layout.position_groups:
                 d[s] = k**2
             np.testing.assert_allclose(A @ A.T, np.diag(d), atol=1e-12)
-            if mode == "shared":
+            if mode != "per_frame":
                 np.testing.assert_allclose(A @ A.T, np.eye(layout.dim), atol=1e-12)
 
 

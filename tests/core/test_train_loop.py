@@ -179,10 +179,16 @@ def test_normalizer_position_scale_switch_reaches_the_normalizer(store: EpisodeS
     with pytest.raises(ValueError, match="normalizer_position_scale"):
         TrainConfig(normalizer_position_scale="per_axis")
     scales = {}
-    for mode in ("per_frame", "shared"):
+    for mode in ("per_frame", "shared", "canonical"):
         _, setup = _setup(store, "tiny", [f"train.normalizer_position_scale={mode}"])
         scales[mode] = dict(setup.normalizer.position_scale)
+    _, fixed = _setup(store, "tiny", ["train.normalizer_position_scale_m=0.5"])
+    assert set(fixed.normalizer.position_scale.values()) == {0.5}
+    with pytest.raises(ValueError, match="normalizer_position_scale_m"):
+        TrainConfig(normalizer_position_scale_m=-1.0)
     # Fig. 1 data: targets fixed in the left frame, spread in the base frame, so the per-frame
     # scales differ; the shared mode gives every frame the same one.
     assert len(set(scales["shared"].values())) == 1
     assert len({round(v, 9) for v in scales["per_frame"].values()}) > 1
+    # canonical: the tiny preset's canonical (base_rel) own scale, in every frame
+    assert set(scales["canonical"].values()) == {scales["per_frame"]["base_rel"]}
