@@ -37,7 +37,7 @@ class _LazyModule:
     def __init__(self, name: str) -> None:
         self.name = name
 
-    def load(self):  # type: ignore[no-untyped-def]
+    def load(self):
         try:
             return importlib.import_module(self.name)
         except ModuleNotFoundError as exc:

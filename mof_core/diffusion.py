@@ -18,9 +18,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, cast
 
 import torch
-from diffusers import DDIMScheduler
+
+if TYPE_CHECKING:
+    # diffusers' __init__ declares DDIMScheduler first as its torch-less placeholder
+    # (utils.dummy_pt_objects, no scheduler methods); type against the real class.
+    from diffusers.schedulers.scheduling_ddim import DDIMScheduler, DDIMSchedulerOutput
+else:
+    from diffusers import DDIMScheduler
 
 from mof_core.policy.config import SchedulerConfig
 
@@ -48,8 +55,9 @@ def sample_training_noise(
     """(x_k, ε, k) for clean x0 (B, H, D): ε ~ N(0, I), k ~ U{0..K−1} per sample."""
     b = x0.shape[0]
     eps = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device="cpu").to(x0.device)
-    k = torch.randint(0, scheduler.config.num_train_timesteps, (b,), generator=generator, device="cpu").to(x0.device)
-    return scheduler.add_noise(x0, eps, k), eps, k
+    # diffusers types config as dict[str, Any]; the FrozenDict it is also has attribute access
+    k = torch.randint(0, scheduler.config.num_train_timesteps, (b,), generator=generator, device="cpu").to(x0.device)  # type: ignore[attr-defined]
+    return scheduler.add_noise(x0, eps, k), eps, k  # type: ignore[arg-type]  # diffusers annotates timesteps as the legacy torch.IntTensor
 
 
 def inference_timesteps(scheduler: DDIMScheduler, num_inference_steps: int, device: torch.device | str = "cpu") -> torch.Tensor:
@@ -88,5 +96,5 @@ def fused_sample(
         if eps.shape != x.shape:
             raise ValueError(f"fused prediction has shape {tuple(eps.shape)}, the state {tuple(x.shape)}")
         weights.append(w)
-        x = scheduler.step(eps, k, x, eta=0.0, generator=generator).prev_sample
+        x = cast("DDIMSchedulerOutput", scheduler.step(eps, k, x, eta=0.0, generator=generator)).prev_sample  # return_dict=True
     return SampleResult(x0=x, weights=torch.stack(weights, dim=1))

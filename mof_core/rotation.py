@@ -72,49 +72,49 @@ def check_trailing_shape(x: Any, shape: tuple[int, ...], name: str) -> None:
         raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
 
 
-def _cat(xs: list, axis: int):  # type: ignore[no-untyped-def]
+def _cat(xs: list, axis: int):
     return torch.cat(xs, dim=axis) if is_torch(xs[0]) else np.concatenate(xs, axis=axis)
 
 
-def _stack(xs: list, axis: int):  # type: ignore[no-untyped-def]
+def _stack(xs: list, axis: int):
     return torch.stack(xs, dim=axis) if is_torch(xs[0]) else np.stack(xs, axis=axis)
 
 
-def _norm(x, keepdims: bool = True):  # type: ignore[no-untyped-def]
+def _norm(x, keepdims: bool = True):
     if is_torch(x):
         return torch.linalg.vector_norm(x, dim=-1, keepdim=keepdims)
     return np.linalg.norm(x, axis=-1, keepdims=keepdims)
 
 
-def _cross(a, b):  # type: ignore[no-untyped-def]
+def _cross(a, b):
     return torch.linalg.cross(a, b, dim=-1) if is_torch(a) else np.cross(a, b, axis=-1)
 
 
-def _sqrt(x):  # type: ignore[no-untyped-def]
+def _sqrt(x):
     return torch.sqrt(x) if is_torch(x) else np.sqrt(x)
 
 
-def _where(c, a, b):  # type: ignore[no-untyped-def]
+def _where(c, a, b):
     return torch.where(c, a, b) if is_torch(a) else np.where(c, a, b)
 
 
-def _min_value(x) -> float:  # type: ignore[no-untyped-def]
+def _min_value(x) -> float:
     if is_torch(x):
         return float(x.detach().min()) if x.numel() else float("inf")
     return float(x.min()) if x.size else float("inf")
 
 
-def _dot(a, b):  # type: ignore[no-untyped-def]
+def _dot(a, b):
     """Inner product over the last axis, kept as a length-1 axis."""
     return (a * b).sum(-1, keepdim=True) if is_torch(a) else (a * b).sum(-1, keepdims=True)
 
 
-def transpose_last(x):  # type: ignore[no-untyped-def]
+def transpose_last(x):
     """Swap the last two axes (matrix transpose over any batch dims)."""
     return x.transpose(-1, -2) if is_torch(x) else np.swapaxes(x, -1, -2)
 
 
-def eye_like(x, n: int):  # type: ignore[no-untyped-def]
+def eye_like(x, n: int):
     if is_torch(x):
         return torch.eye(n, dtype=x.dtype, device=x.device)
     return np.eye(n, dtype=x.dtype)

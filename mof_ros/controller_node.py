@@ -164,7 +164,7 @@ class ControllerNode(Node):
         if self._cycle % self.config.status_every_n_cycles == 0:
             self.status_pub.publish(self._status_msg(status, now_msg))
 
-    def _status_msg(self, status, now_msg) -> ControllerStatus:  # type: ignore[no-untyped-def]
+    def _status_msg(self, status, now_msg) -> ControllerStatus:
         msg = ControllerStatus()
         msg.header.stamp = now_msg.to_msg()
         msg.mode = status.mode

@@ -120,7 +120,7 @@ class PolicyNode(Node):
         except ValueError as exc:
             self.get_logger().warning(f"ignoring odometry: {exc}", throttle_duration_sec=2.0)
 
-    def _image_callback(self, camera: str):  # type: ignore[no-untyped-def]
+    def _image_callback(self, camera: str):
         def on_image(msg: Image) -> None:
             try:
                 self.runner.add_image(camera, messages.stamp_to_ns(msg.header.stamp), messages.image_from_msg(msg))

@@ -200,7 +200,7 @@ class TopicRecorder:
                 node.create_subscription(msg_type, topic, self._callback(topic), qos_depth, raw=True)
             )
 
-    def _callback(self, topic: str):  # type: ignore[no-untyped-def]
+    def _callback(self, topic: str):
         def write(data: bytes) -> None:
             self.recorder.write(topic, data, time.time_ns(), self.node.get_clock().now().nanoseconds)
 
@@ -212,7 +212,7 @@ class TopicRecorder:
         self._subs.clear()
 
 
-def read_messages(path: str | os.PathLike[str], topics: list[str] | None = None):  # type: ignore[no-untyped-def]
+def read_messages(path: str | os.PathLike[str], topics: list[str] | None = None):
     """Yield (topic, log_time_ns, decoded message) from an MCAP file written by `McapRecorder`."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory

@@ -437,7 +437,8 @@ def router_episodes_from_mcap(mcap_path: Path) -> tuple[tuple[str, ...], list[An
     from mof_ros.messages import router_weights_from_msg
     from mof_ros.recorder import read_messages, read_metadata
 
-    stamps, logs, weights, names = [], [], [], ()
+    stamps, logs, weights = [], [], []
+    names: tuple[str, ...] = ()
     for _topic, log_ns, msg in read_messages(mcap_path, ["/mof/router_weights"]):
         data = router_weights_from_msg(msg)
         names = data.expert_names

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from numpy.typing import ArrayLike
 
 from mof_core import robot_model as rm
 
@@ -49,7 +50,7 @@ def rotation_to_quat(rot: np.ndarray) -> np.ndarray:
     return quat
 
 
-def camera_quat(forward: np.ndarray, up: np.ndarray) -> np.ndarray:
+def camera_quat(forward: ArrayLike, up: ArrayLike) -> np.ndarray:
     """Orientation of a MuJoCo camera (looks along its -z, image up is its +y) in its body."""
     f = np.asarray(forward, dtype=float)
     f = f / np.linalg.norm(f)

@@ -113,7 +113,7 @@ class SimBridgeNode(Node):
         self._sim0 = self.env.time
         self._next_camera = self.env.time
 
-    def _on_reset(self, request, response):  # type: ignore[no-untyped-def]
+    def _on_reset(self, request, response):
         try:
             seed = self._episode_seed()
             self._reset(seed)
@@ -126,13 +126,13 @@ class SimBridgeNode(Node):
         self.get_logger().info(f"episode reset, seed {seed}")
         return response
 
-    def _on_success(self, request, response):  # type: ignore[no-untyped-def]
+    def _on_success(self, request, response):
         response.success = self.env.success()
         response.message = f"task={self.env.task.name} seed={self.env.seed} t={self.env.time:.2f}"
         return response
 
     # --------------------------------------------------------------------------- commands
-    def _on_command(self, msg) -> None:  # type: ignore[no-untyped-def]
+    def _on_command(self, msg) -> None:
         try:
             command = JointCommand.from_message(list(msg.name), list(msg.velocity), list(msg.position))
         except ValueError as exc:
@@ -175,7 +175,7 @@ class SimBridgeNode(Node):
             self._report_wall = now
             self._report_sim = self.env.time
 
-    def _stamp(self):  # type: ignore[no-untyped-def]
+    def _stamp(self):
         from builtin_interfaces.msg import Time
 
         t = self.env.time

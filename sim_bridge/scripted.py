@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -137,7 +138,7 @@ class ScriptedDemo:
         env = self.env
         env.reset(seed)
         task = env.task
-        gripper = tuple(float(g) for g in task.initial_gripper)
+        gripper = cast("tuple[float, float]", tuple(float(g) for g in task.initial_gripper))
         targets = {"left": env.ee_pose_world("left"), "right": env.ee_pose_world("right")}
         steps: dict[str, list[np.ndarray]] = {}
         base_start_world = env.base_pose()
@@ -150,17 +151,18 @@ class ScriptedDemo:
                 base_at_start = env.base_pose()
                 in_base = {side: invert_pose(base_at_start) @ start[side] for side in ("left", "right")}
                 goal = {"left": wp.left, "right": wp.right}
-                grip = gripper if wp.gripper is None else tuple(float(g) for g in wp.gripper)
+                grip = gripper if wp.gripper is None else cast("tuple[float, float]", tuple(float(g) for g in wp.gripper))
                 base_start_world = base_at_start
                 for k in range(1, n + 1):
                     s = min_jerk(k / n)
                     base_plan = base_start_world @ planar_offset(wp.base_forward * s)
                     new_targets = {}
                     for side in ("left", "right"):
-                        if goal[side] is None:
+                        side_goal = goal[side]
+                        if side_goal is None:
                             new_targets[side] = base_plan @ in_base[side]
                         else:
-                            new_targets[side] = interpolate_pose(start[side], goal[side], s)
+                            new_targets[side] = interpolate_pose(start[side], side_goal, s)
                     if record:
                         obs = env.observation(images=images)
                         for key in ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos"):

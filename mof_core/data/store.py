@@ -29,7 +29,7 @@ from __future__ import annotations
 import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zarr
@@ -223,16 +223,16 @@ class EpisodeStore:
     @property
     def episode_ends(self) -> np.ndarray:
         """Cumulative episode lengths, (E,) int64."""
-        return np.asarray(self._group["meta/episode_ends"][:], dtype=np.int64)
+        return np.asarray(cast(zarr.Array, self._group["meta/episode_ends"])[:], dtype=np.int64)
 
     @property
     def n_episodes(self) -> int:
-        return int(self._group["meta/episode_ends"].shape[0])
+        return int(cast(zarr.Array, self._group["meta/episode_ends"]).shape[0])
 
     @property
     def n_steps(self) -> int:
-        ends = self._group["meta/episode_ends"]
-        return int(ends[-1]) if ends.shape[0] else 0
+        ends = cast(zarr.Array, self._group["meta/episode_ends"])
+        return int(cast(np.int64, ends[-1])) if ends.shape[0] else 0
 
     @property
     def episode_seeds(self) -> list[int]:
@@ -253,9 +253,9 @@ class EpisodeStore:
         if not -n <= i < n:
             raise IndexError(f"episode index {i} out of range for a store with {n} episodes")
         i = i % n
-        ends = self._group["meta/episode_ends"]
-        start = int(ends[i - 1]) if i > 0 else 0
-        return slice(start, int(ends[i]))
+        ends = cast(zarr.Array, self._group["meta/episode_ends"])
+        start = int(cast(np.int64, ends[i - 1])) if i > 0 else 0
+        return slice(start, int(cast(np.int64, ends[i])))
 
     def array(self, key: str) -> zarr.Array:
         """The zarr array ``data/<key>`` (index it to read; ``[:]`` loads it)."""
@@ -264,7 +264,7 @@ class EpisodeStore:
         full = f"data/{key}"
         if full not in self._group:
             raise KeyError(f"array {key!r} is not written yet (the store has no episodes)")
-        return self._group[full]
+        return cast(zarr.Array, self._group[full])
 
     def episode(self, i: int, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Episode ``i`` as numpy arrays (all keys, or the given ones)."""
@@ -316,9 +316,9 @@ class EpisodeStore:
             elif value.ndim != 2:
                 raise ValueError(f"episode key {key!r} has shape {value.shape}, expected (T, n)")
             full = f"data/{key}"
-            if full in self._group and self._group[full].shape[1:] != value.shape[1:]:
+            if full in self._group and cast(zarr.Array, self._group[full]).shape[1:] != value.shape[1:]:
                 raise ValueError(
-                    f"episode key {key!r} has per-step shape {value.shape[1:]}, the store holds {self._group[full].shape[1:]}"
+                    f"episode key {key!r} has per-step shape {value.shape[1:]}, the store holds {cast(zarr.Array, self._group[full]).shape[1:]}"
                 )
             out[key] = value
         return out
@@ -332,16 +332,16 @@ class EpisodeStore:
         if not self.writable:
             raise PermissionError(f"episode store {self.path} is open read-only (open it with mode='a')")
         arrays = self._validate_episode(episode)
-        data = self._group["data"]
+        data = cast(zarr.Group, self._group["data"])
         for key, value in arrays.items():
             if key not in data:
                 chunk_rows = 1 if key.startswith(IMAGE_PREFIX) else _LOWDIM_CHUNK_ROWS
                 data.create_array(
                     key, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=(chunk_rows, *value.shape[1:])
                 )
-            data[key].append(value, axis=0)
+            cast(zarr.Array, data[key]).append(value, axis=0)
         length = next(iter(arrays.values())).shape[0]
-        ends = self._group["meta/episode_ends"]
+        ends = cast(zarr.Array, self._group["meta/episode_ends"])
         ends.append(np.array([self.n_steps + length], dtype=np.int64))
         seeds = [*self.episode_seeds, None if seed is None else int(seed)]
         flags = [*self.episode_success, bool(success)]

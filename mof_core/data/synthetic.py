@@ -98,7 +98,8 @@ def generate_episode(config: Fig1DatasetConfig, index: int, layout: ActionLayout
     """Episode ``index`` as a dict of the store's keys (see the module docstring)."""
     rng = np.random.default_rng([config.seed, index])
     length = config.episode_length
-    base0 = _planar(*rng.uniform(-config.base_spread, config.base_spread, size=2), rng.uniform(-np.pi, np.pi))
+    base_x, base_y = rng.uniform(-config.base_spread, config.base_spread, size=2)
+    base0 = _planar(base_x, base_y, rng.uniform(-np.pi, np.pi))
     base_step = _planar(config.base_speed * rng.uniform(-1, 1), config.base_speed * rng.uniform(-1, 1),
                         config.base_yaw_rate * rng.uniform(-1, 1))
     axis = rng.normal(size=3)

@@ -52,6 +52,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mof_core.train.config import POSITION_SCALE_MODES
 
 DEFAULT_VARIANTS = ("dp_base", "dp_left", "mof_moe+canonical_left", "mof_ensemble+canonical_left",
@@ -159,6 +161,8 @@ def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = Tru
                         out / variant.replace("+", "_").replace("@", "_"),
                         progress=progress)
         train_s = time.monotonic() - t0
+        if trained.checkpoint is None:  # train() always saves at the end; a None is a bug there
+            raise RuntimeError(f"{variant}: training saved no checkpoint")
         policy = load_policy(trained.checkpoint, "cpu")  # what `mof eval` and the policy node load
         cfg = policy.config
         sampler = SequenceSampler(store, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon, keys=cfg.obs_keys,
@@ -195,6 +199,42 @@ def merge_results(paths: list[str | Path], settings: Fig1Settings) -> dict[str, 
     return merged
 
 
+def aggregate_seeds(paths: list[str | Path], settings: Fig1Settings) -> dict[str, Any]:
+    """Combine runs (results.json, or their directories) that differ only in ``seed`` (a seed
+    changes both the synthetic data and the initial weights): per variant the mean position /
+    rotation error over the seeds, their standard error (sample std / √n; 0 for one seed) and the
+    per-seed values; acceptance on the means. Only variants present in every run are kept."""
+    runs = []
+    for path in paths:
+        path = Path(path)
+        runs.append(json.loads((path / "results.json" if path.is_dir() else path).read_text()))
+    if not runs:
+        raise ValueError("aggregate_seeds needs at least one run")
+    seeds = [r["settings"]["seed"] for r in runs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"two runs have the same seed ({seeds}); aggregate distinct seeds")
+    base = {k: v for k, v in runs[0]["settings"].items() if k not in ("seed", "variants")}
+    for path, r in zip(paths, runs, strict=True):
+        if {k: v for k, v in r["settings"].items() if k not in ("seed", "variants")} != base:
+            raise ValueError(f"{path}: settings differ from the first run's in more than the seed")
+    names = [v for v in runs[0]["variants"] if all(v in r["variants"] for r in runs)]
+    variants: dict[str, Any] = {}
+    for name in names:
+        entry: dict[str, Any] = {"per_seed": {}}
+        for key, sem_key in (("position_error_m", "position_error_sem"), ("rotation_error_rad", "rotation_error_sem"),
+                             ("train_s", None)):
+            values = np.array([r["variants"][name][key] for r in runs], dtype=np.float64)
+            entry[key] = float(values.mean())
+            if sem_key is not None:
+                entry[sem_key] = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0
+        for seed, r in zip(seeds, runs, strict=True):
+            entry["per_seed"][str(seed)] = {k: r["variants"][name][k] for k in ("position_error_m", "rotation_error_rad")}
+        variants[name] = entry
+    out = {"settings": {**base, "seeds": seeds, "variants": names}, "variants": variants}
+    out["acceptance"] = acceptance(variants, settings)
+    return out
+
+
 def acceptance(variants: dict[str, dict[str, Any]], settings: Fig1Settings) -> dict[str, Any]:
     """The three checks of the module docstring (where the variants they compare ran).
 
@@ -220,6 +260,19 @@ def acceptance(variants: dict[str, dict[str, Any]], settings: Fig1Settings) -> d
     return checks
 
 
+def _colour(variant: str) -> str:
+    """Bars by kind: diagnostics (@…) light grey, projection ablations red, MoF blues, DP greys/green."""
+    if "@" in variant:
+        return "#ccc"
+    if "ortho_proj" in variant:
+        return "#c44"
+    if variant.startswith("mof_moe"):
+        return "#37c"
+    if variant.startswith("mof_"):
+        return "#59e"
+    return "#3a7" if variant == "dp_left" else "#888"
+
+
 def bar_chart(results: dict[str, Any], path: Path) -> None:
     import matplotlib
 
@@ -230,13 +283,19 @@ def bar_chart(results: dict[str, Any], path: Path) -> None:
     pos = [results["variants"][n]["position_error_m"] for n in names]
     rot = [results["variants"][n]["rotation_error_rad"] for n in names]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for ax, values, label in ((axes[0], pos, "position error (m)"), (axes[1], rot, "rotation error (rad)")):
-        ax.bar(range(len(names)), values, color=["#888", "#3a7", "#37c", "#59e", "#c44"][: len(names)])
+    # standard errors over seeds, where the results aggregate several (`aggregate_seeds`)
+    pos_err = [results["variants"][n].get("position_error_sem", 0.0) for n in names]
+    rot_err = [results["variants"][n].get("rotation_error_sem", 0.0) for n in names]
+    for ax, values, err, label in ((axes[0], pos, pos_err, "position error (m)"),
+                                   (axes[1], rot, rot_err, "rotation error (rad)")):
+        ax.bar(range(len(names)), values, yerr=err if any(err) else None, capsize=3, color=[_colour(n) for n in names])
+        ax.set_yscale("log")  # dp_base is tens of times the others
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels(names, rotation=25, ha="right", fontsize=8)
         ax.set_ylabel(label)
     s = results["settings"]
-    fig.suptitle(f"Fig. 1 synthetic task: {s['preset']} models, {s['steps']} steps, held-out episodes")
+    seeds = f"seeds {s['seeds']}" if "seeds" in s else f"seed {s['seed']}"
+    fig.suptitle(f"Fig. 1 synthetic task: {s['preset']} models, {s['steps']} steps, {seeds}, held-out episodes")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -244,10 +303,13 @@ def bar_chart(results: dict[str, Any], path: Path) -> None:
 
 def format_table(results: dict[str, Any]) -> str:
     w = max([26, *(len(n) for n in results["variants"])])
-    lines = [f"{'variant':>{w}} | {'position (m)':>12} | {'rotation (rad)':>14} | {'train s':>7}"]
+    lines = [f"{'variant':>{w}} | {'position (m)':>17} | {'rotation (rad)':>17} | {'train s':>7}"]
     lines.append("-" * len(lines[0]))
     for name, r in results["variants"].items():
-        lines.append(f"{name:>{w}} | {r['position_error_m']:12.4f} | {r['rotation_error_rad']:14.4f} | {r['train_s']:7.0f}")
+        pos, rot = f"{r['position_error_m']:.4f}", f"{r['rotation_error_rad']:.4f}"
+        if "position_error_sem" in r:  # aggregated over seeds: mean ± standard error
+            pos, rot = f"{pos} ± {r['position_error_sem']:.4f}", f"{rot} ± {r['rotation_error_sem']:.4f}"
+        lines.append(f"{name:>{w}} | {pos:>17} | {rot:>17} | {r['train_s']:7.0f}")
     lines.append("acceptance: " + ", ".join(f"{k}={v}" for k, v in results["acceptance"].items()))
     return "\n".join(lines)
 
@@ -269,14 +331,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
     parser.add_argument("--check", action="store_true", help="exit with 1 when an acceptance check fails")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--aggregate", nargs="+", metavar="DIR",
+                        help="do not train: combine runs that differ only in --seed (mean ± standard error; writes --out)")
     parser.add_argument("--merge", nargs="+", metavar="DIR",
                         help="do not train: combine the results.json of runs that split the variants (writes --out)")
     args = parser.parse_args(argv)
     settings = Fig1Settings(preset=args.preset, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                             n_episodes=args.episodes, variants=tuple(args.variants),
                             normalizer_position_scale=args.normalizer_position_scale, mof_canonical=args.mof_canonical)
-    if args.merge:
-        results = merge_results(args.merge, settings)
+    if args.merge and args.aggregate:
+        parser.error("--merge and --aggregate: one at a time (merge the variants of each seed first)")
+    if args.merge or args.aggregate:
+        results = merge_results(args.merge, settings) if args.merge else aggregate_seeds(args.aggregate, settings)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(results, indent=2))

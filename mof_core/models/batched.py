@@ -36,14 +36,14 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, TypedDict, cast
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.func import functional_call, vmap
 
-from mof_core.models.dit import DiTDenoiser
+from mof_core.models.dit import DiTBlock, DiTDenoiser
 from mof_core.models.skinny_gemm import batched_linear
 from mof_core.models.unet1d import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
 
@@ -81,7 +81,8 @@ class _Conv:
 
     def __init__(self, convs: Sequence[nn.Conv1d]) -> None:
         c0 = convs[0]
-        self.kernel, self.stride, self.padding = c0.kernel_size[0], c0.stride[0], c0.padding[0]  # type: ignore[index]
+        # the U-Net's convolutions all have numeric padding (a tuple; never 'same'/'valid')
+        self.kernel, self.stride, self.padding = c0.kernel_size[0], c0.stride[0], cast(int, c0.padding[0])
         w = torch.stack([c.weight for c in convs])
         self.weight = w.reshape(w.shape[0], w.shape[1], -1).contiguous()
         self.bias = torch.stack([c.bias for c in convs])  # type: ignore[misc]
@@ -168,6 +169,22 @@ class _ResBlock:
         return out + (x if self.residual is None else self.residual(x))
 
 
+class _UnetWeights(TypedDict):
+    """`StackedUnet1D`'s stacked weights (see `StackedUnet1D._build`)."""
+
+    res: list[_ResBlock]
+    film_w: torch.Tensor
+    film_b: torch.Tensor
+    step_w1: torch.Tensor
+    step_b1: torch.Tensor
+    step_w2: torch.Tensor
+    step_b2: torch.Tensor
+    down: list[_Conv]
+    up: list[_ConvTranspose]
+    final_block: _ConvBlock
+    final_conv: _Conv
+
+
 class StackedUnet1D:
     """E `ConditionalUnet1D` experts of one architecture, evaluated as one batched computation.
 
@@ -180,7 +197,7 @@ class StackedUnet1D:
         _check_same_architecture(experts)
         self.experts = list(experts)
         self._cache_key: tuple[tuple[int, int], ...] | None = None
-        self._weights: dict[str, object] | None = None
+        self._weights: _UnetWeights | None = None
 
     def __deepcopy__(self, memo: dict[int, object]) -> StackedUnet1D:
         # a copied policy (EMA) gets an executor over its own copied experts, without the cache
@@ -190,7 +207,7 @@ class StackedUnet1D:
     def _param_key(self) -> tuple[tuple[int, int], ...]:
         return tuple((p._version, p.data_ptr()) for m in self.experts for p in m.parameters())
 
-    def _build(self) -> dict[str, object]:
+    def _build(self) -> _UnetWeights:
         ex = self.experts
         u0 = ex[0]
         blocks_per_expert = [m.residual_blocks() for m in ex]
@@ -201,24 +218,24 @@ class StackedUnet1D:
             blocks = [bpe[j] for bpe in blocks_per_expert]
             res.append(_ResBlock(blocks, offset))
             offset += res[-1].film_width
-            film_w.append(torch.stack([b.cond_encoder[1].weight for b in blocks]))  # type: ignore[union-attr]
-            film_b.append(torch.stack([b.cond_encoder[1].bias for b in blocks]))  # type: ignore[union-attr]
+            film_w.append(torch.stack([cast(nn.Linear, b.cond_encoder[1]).weight for b in blocks]))
+            film_b.append(torch.stack([cast(nn.Linear, b.cond_encoder[1]).bias for b in blocks]))
         enc = [m.diffusion_step_encoder for m in ex]
         return {
             "res": res,
             "film_w": torch.cat(film_w, dim=1),  # (E, F_total, cond_dim)
             "film_b": torch.cat(film_b, dim=1),  # (E, F_total)
-            "step_w1": torch.stack([s[1].weight for s in enc]),  # type: ignore[index]
-            "step_b1": torch.stack([s[1].bias for s in enc]),  # type: ignore[index]
-            "step_w2": torch.stack([s[3].weight for s in enc]),  # type: ignore[index]
-            "step_b2": torch.stack([s[3].bias for s in enc]),  # type: ignore[index]
-            "down": [_Conv([m.down_modules[i][2].conv for m in ex]) for i in range(len(u0.down_modules) - 1)],  # type: ignore[index,union-attr]
-            "up": [_ConvTranspose([m.up_modules[i][2].conv for m in ex]) for i in range(len(u0.up_modules))],  # type: ignore[index,union-attr]
+            "step_w1": torch.stack([cast(nn.Linear, s[1]).weight for s in enc]),
+            "step_b1": torch.stack([cast(nn.Linear, s[1]).bias for s in enc]),
+            "step_w2": torch.stack([cast(nn.Linear, s[3]).weight for s in enc]),
+            "step_b2": torch.stack([cast(nn.Linear, s[3]).bias for s in enc]),
+            "down": [_Conv([m.down_modules[i][2].conv for m in ex]) for i in range(len(u0.down_modules) - 1)],  # type: ignore[index]
+            "up": [_ConvTranspose([m.up_modules[i][2].conv for m in ex]) for i in range(len(u0.up_modules))],  # type: ignore[index]
             "final_block": _ConvBlock([m.final_conv[0] for m in ex]),  # type: ignore[misc]
             "final_conv": _Conv([m.final_conv[1] for m in ex]),  # type: ignore[misc]
         }
 
-    def weights(self) -> dict[str, object]:
+    def weights(self) -> _UnetWeights:
         if torch.is_grad_enabled():
             self._weights, self._cache_key = None, None
             return self._build()
@@ -235,16 +252,16 @@ class StackedUnet1D:
     def _step_embeddings(self, timesteps: torch.Tensor) -> torch.Tensor:
         """(N,) steps → (E, N, E_k) every expert's step embedding."""
         w = self.weights()
-        sin = self.experts[0].diffusion_step_encoder[0](timesteps.to(w["step_w1"].device))  # type: ignore[index,union-attr]
+        sin = self.experts[0].diffusion_step_encoder[0](timesteps.to(w["step_w1"].device))
         sin = sin.expand(self.n_experts, -1, -1)
-        h = F.mish(batched_linear(sin, w["step_w1"], w["step_b1"]))  # type: ignore[arg-type]
-        return batched_linear(h, w["step_w2"], w["step_b2"])  # type: ignore[arg-type]
+        h = F.mish(batched_linear(sin, w["step_w1"], w["step_b1"]))
+        return batched_linear(h, w["step_w2"], w["step_b2"])
 
     def _film(self, emb: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
         """FiLM columns (E, N, F_total) from z = [e, c]: emb (E, N, E_k), cond (E, N, G)."""
         w = self.weights()
         z = emb if cond is None else torch.cat([emb, cond], dim=-1)
-        return batched_linear(F.mish(z), w["film_w"], w["film_b"])  # type: ignore[arg-type]
+        return batched_linear(F.mish(z), w["film_w"], w["film_b"])
 
     def _check_cond(self, global_cond: torch.Tensor | None) -> None:
         g = self.experts[0].global_cond_dim
@@ -281,7 +298,7 @@ class StackedUnet1D:
             raise ValueError(f"sample must be ({self.n_experts}, B, T, {u0.input_dim}) with T a multiple of "
                              f"{u0.horizon_multiple}, got {tuple(sample.shape)}")
         x = sample
-        res: list[_ResBlock] = w["res"]  # type: ignore[assignment]
+        res: list[_ResBlock] = w["res"]
         n_down = len(u0.down_modules)
         skips = []
         i = 0
@@ -290,7 +307,7 @@ class StackedUnet1D:
             i += 2
             skips.append(x)
             if level < n_down - 1:
-                x = w["down"][level](x)  # type: ignore[index]
+                x = w["down"][level](x)
         for _ in range(2):
             x = res[i](x, film)
             i += 1
@@ -298,8 +315,8 @@ class StackedUnet1D:
             x = torch.cat((x, skips.pop()), dim=-1)
             x = res[i + 1](res[i](x, film), film)
             i += 2
-            x = w["up"][level](x)  # type: ignore[index]
-        return w["final_conv"](w["final_block"](x))  # type: ignore[operator]
+            x = w["up"][level](x)
+        return w["final_conv"](w["final_block"](x))
 
     def __call__(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None) -> torch.Tensor:
         """Same contract as `loop_unet`: timestep a scalar or one per sample (B,)."""
@@ -336,11 +353,18 @@ class StackedDiT:
             mods = [get(m) for m in ex]
             return torch.stack([m.weight for m in mods]), torch.stack([m.bias for m in mods])
 
+        def ada(m: DiTDenoiser, i: int) -> nn.Linear:
+            """Block i's adaLN modulation Linear."""
+            return cast(nn.Linear, cast(DiTBlock, m.blocks[i]).adaLN_modulation[1])
+
+        def final(m: DiTDenoiser) -> nn.Linear:
+            return cast(nn.Linear, m.final_modulation[1])
+
         n_layers = len(ex[0].blocks)
-        mod_w = torch.cat([torch.stack([m.blocks[i].adaLN_modulation[1].weight for m in ex]) for i in range(n_layers)]
-                          + [torch.stack([m.final_modulation[1].weight for m in ex])], dim=1)
-        mod_b = torch.cat([torch.stack([m.blocks[i].adaLN_modulation[1].bias for m in ex]) for i in range(n_layers)]
-                          + [torch.stack([m.final_modulation[1].bias for m in ex])], dim=1)
+        mod_w = torch.cat([torch.stack([ada(m, i).weight for m in ex]) for i in range(n_layers)]
+                          + [torch.stack([final(m).weight for m in ex])], dim=1)
+        mod_b = torch.cat([torch.stack([ada(m, i).bias for m in ex]) for i in range(n_layers)]
+                          + [torch.stack([final(m).bias for m in ex])], dim=1)
         return {
             "step1": lin(lambda m: m.step_encoder[1]), "step2": lin(lambda m: m.step_encoder[3]),
             "cond": lin(lambda m: m.cond_proj) if ex[0].cond_proj is not None else None,
@@ -395,7 +419,7 @@ class StackedDiT:
         if e != self.n_experts or tuple(sample.shape[2:]) != (d0.horizon, d0.input_dim):
             raise ValueError(f"sample must be ({self.n_experts}, B, {d0.horizon}, {d0.input_dim}), got {tuple(sample.shape)}")
         d = w["pos"].shape[-1]
-        h = d0.blocks[0].n_heads
+        h = cast(DiTBlock, d0.blocks[0]).n_heads
         x = batched_linear(sample.reshape(e, b * t, -1), *w["input"]).view(e, b, t, d) + w["pos"][:, None]
         for i, blk in enumerate(w["blocks"]):
             m = film[:, :, None, 6 * d * i : 6 * d * (i + 1)]

@@ -17,6 +17,7 @@ experts of `mof_core.models.batched.VmapExperts`).
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import nn
@@ -41,8 +42,8 @@ class DiTBlock(nn.Module):
         hidden = int(d_model * mlp_ratio)
         self.mlp = nn.Sequential(nn.Linear(d_model, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, d_model))
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(d_model, 6 * d_model))
-        nn.init.zeros_(self.adaLN_modulation[1].weight)
-        nn.init.zeros_(self.adaLN_modulation[1].bias)
+        nn.init.zeros_(cast(nn.Linear, self.adaLN_modulation[1]).weight)
+        nn.init.zeros_(cast(nn.Linear, self.adaLN_modulation[1]).bias)
 
     def attention(self, x: torch.Tensor) -> torch.Tensor:
         b, t, d = x.shape
@@ -87,7 +88,7 @@ class DiTDenoiser(nn.Module):
         self.final_norm = nn.LayerNorm(d_model, elementwise_affine=False, eps=1e-6)
         self.final_modulation = nn.Sequential(nn.SiLU(), nn.Linear(d_model, 2 * d_model))
         self.output_proj = nn.Linear(d_model, input_dim)
-        for lin in (self.final_modulation[1], self.output_proj):
+        for lin in (cast(nn.Linear, self.final_modulation[1]), self.output_proj):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 

@@ -24,10 +24,15 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING, cast
 
 import torch
 from torch import nn
+
+if TYPE_CHECKING:
+    #: one down/up level as the loops unpack it: ``nn.ModuleList([res1, res2, down- or upsample])``
+    _Level = tuple["ConditionalResidualBlock1D", "ConditionalResidualBlock1D", nn.Module]
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -204,10 +209,10 @@ class ConditionalUnet1D(nn.Module):
     def residual_blocks(self) -> list[ConditionalResidualBlock1D]:
         """All FiLM blocks in execution order (down, mid, up)."""
         blocks: list[ConditionalResidualBlock1D] = []
-        for res1, res2, _ in self.down_modules:  # type: ignore[misc]
+        for res1, res2, _ in cast("Iterable[_Level]", self.down_modules):
             blocks += [res1, res2]
-        blocks += list(self.mid_modules)  # type: ignore[arg-type]
-        for res1, res2, _ in self.up_modules:  # type: ignore[misc]
+        blocks += cast("list[ConditionalResidualBlock1D]", list(self.mid_modules))
+        for res1, res2, _ in cast("Iterable[_Level]", self.up_modules):
             blocks += [res1, res2]
         return blocks
 
@@ -240,13 +245,13 @@ class ConditionalUnet1D(nn.Module):
             assert global_cond is not None
             feature = torch.cat([feature, global_cond], dim=-1)
         skips = []
-        for res1, res2, downsample in self.down_modules:  # type: ignore[misc]
+        for res1, res2, downsample in cast("Iterable[_Level]", self.down_modules):
             x = res2(res1(x, feature), feature)
             skips.append(x)
             x = downsample(x)
         for mid in self.mid_modules:
             x = mid(x, feature)
-        for res1, res2, upsample in self.up_modules:  # type: ignore[misc]
+        for res1, res2, upsample in cast("Iterable[_Level]", self.up_modules):
             x = torch.cat((x, skips.pop()), dim=1)
             x = upsample(res2(res1(x, feature), feature))
         x = self.final_conv(x)

@@ -110,6 +110,9 @@ class ResNet18Encoder(nn.Module):
     ImageNet normalization, the GroupNorm ResNet-18 trunk, spatial softmax, Linear.
     """
 
+    mean: torch.Tensor  # buffers (register_buffer in __init__)
+    std: torch.Tensor
+
     def __init__(self, feature_dim: int = 64, num_keypoints: int = 32) -> None:
         super().__init__()
         self.backbone = ResNet18Trunk()

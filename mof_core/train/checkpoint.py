@@ -27,7 +27,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from safetensors import SafetensorError
@@ -37,6 +37,10 @@ from torch import nn
 from mof_core.action_space import ActionLayout
 from mof_core.normalizer import FrameNormalizer
 from mof_core.train.config import RunConfig
+
+if TYPE_CHECKING:
+    from mof_core.policy.config import PolicyConfig
+    from mof_core.policy.mof import MoFPolicy
 
 FORMAT = "mof-checkpoint"
 SCHEMA_VERSION = 1
@@ -136,7 +140,7 @@ def save_checkpoint(
     if train_state.torch_rng_state is not None:
         opt["rng/torch"] = train_state.torch_rng_state.detach().cpu().contiguous()
     save_file(opt if opt else {"rng/empty": torch.zeros(0)}, str(tmp / OPTIMIZER_FILE))
-    policy_config = policy.config.to_dict() if hasattr(policy, "config") else dict(run_config.policy)  # type: ignore[operator]
+    policy_config = cast("PolicyConfig", policy.config).to_dict() if hasattr(policy, "config") else dict(run_config.policy)
     config = {
         "format": FORMAT,
         "schema_version": SCHEMA_VERSION,
@@ -238,7 +242,7 @@ def check_weights_match(policy: nn.Module, weights: dict[str, torch.Tensor], wha
         raise ValueError(f"{what}: weights do not match the policy its config builds ({'; '.join(parts)})")
 
 
-def build_policy_from_config(policy_config: dict[str, Any]) -> nn.Module:
+def build_policy_from_config(policy_config: dict[str, Any]) -> MoFPolicy:
     """The policy engineer's ``build_policy`` on a config dict (``PolicyConfig.from_dict``)."""
     from mof_core.policy import build_policy
     from mof_core.policy.config import PolicyConfig
@@ -255,7 +259,7 @@ class LoadedCheckpoint:
     directory: Path
     config: dict[str, Any]
     run_config: RunConfig
-    policy: nn.Module
+    policy: MoFPolicy
     normalizer: FrameNormalizer
     ema_weights: dict[str, torch.Tensor]
     raw_weights: dict[str, torch.Tensor]
@@ -284,7 +288,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", for_re
     if policy_layout is not None and policy_layout != layout:
         raise ValueError(f"checkpoint {directory}: its policy config builds layout {policy_layout.channel_names} "
                          f"but the checkpoint records {layout.channel_names}")
-    policy.set_normalizer(normalizer)  # type: ignore[operator]
+    policy.set_normalizer(normalizer)
     tensors = _load_tensors(model_path)
     ema = {k[4:]: v for k, v in tensors.items() if k.startswith("ema/")}
     raw = {k[4:]: v for k, v in tensors.items() if k.startswith("raw/")}
@@ -306,7 +310,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", for_re
     return LoadedCheckpoint(directory, config, run_config, policy, normalizer, ema, raw, train_state)
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
+def load_policy(path: str | Path, device: str | torch.device = "cpu") -> MoFPolicy:
     """The trained policy of a checkpoint (or run) directory, EMA weights, eval mode, on ``device``."""
     policy = load_checkpoint(path, device=device).policy
     policy.eval()

@@ -70,7 +70,7 @@ def prepare_training(run_config: RunConfig, store: EpisodeStore, resume: LoadedC
     policy_config = PolicyConfig.from_dict(run_config.policy)
     check_store_fits(policy_config, store)
     train_eps, val_eps = split_episodes(store.n_episodes, run_config.train.val_episodes)
-    kwargs = {"n_obs_steps": policy_config.n_obs_steps, "horizon": policy_config.horizon, "keys": policy_config.obs_keys}
+    kwargs: dict[str, Any] = {"n_obs_steps": policy_config.n_obs_steps, "horizon": policy_config.horizon, "keys": policy_config.obs_keys}
     sampler = SequenceSampler(store, episodes=train_eps, **kwargs)
     val_sampler = SequenceSampler(store, episodes=val_eps, **kwargs) if val_eps else None
     if resume is not None:
@@ -83,5 +83,5 @@ def prepare_training(run_config: RunConfig, store: EpisodeStore, resume: LoadedC
             normalizer = normalizer.with_position_scale(run_config.train.normalizer_position_scale_m)
     torch.manual_seed(run_config.train.seed)  # the initial weights depend on the seed only
     policy = build_policy_from_config(policy_config.to_dict())
-    policy.set_normalizer(normalizer)  # type: ignore[operator]
+    policy.set_normalizer(normalizer)
     return TrainingSetup(policy, policy_config, sampler, val_sampler, normalizer)

@@ -84,3 +84,40 @@ def test_acceptance_checks_and_merge(tmp_path: Path) -> None:
     (tmp_path / "b" / "results.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="settings differ"):
         merge_results([tmp_path / "a", tmp_path / "b"], settings)
+
+
+def test_aggregate_seeds_means_standard_errors_and_refusals(tmp_path: Path) -> None:
+    from mof_core.experiments.fig1 import aggregate_seeds
+
+    settings = Fig1Settings()
+    values = {  # variant: per-seed position errors (rotation = 2 × position)
+        "dp_base": [0.8, 0.7, 0.9], "dp_left": [0.10, 0.12, 0.08], "mof_moe+canonical_left": [0.09, 0.1, 0.11],
+    }
+    dirs = []
+    for seed in range(3):
+        d = tmp_path / f"seed_{seed}"
+        d.mkdir()
+        r = {"settings": {**settings.__dict__, "seed": seed, "variants": list(values)},
+             "variants": {v: {"position_error_m": p[seed], "rotation_error_rad": 2 * p[seed], "train_s": 10 + seed}
+                          for v, p in values.items()}}
+        if seed == 2:  # a variant only one run has is left out
+            r["variants"]["dp_right"] = {"position_error_m": 1.0, "rotation_error_rad": 1.0, "train_s": 1}
+        (d / "results.json").write_text(json.dumps(r))
+        dirs.append(d)
+    agg = aggregate_seeds(dirs, settings)
+    assert list(agg["variants"]) == list(values) and agg["settings"]["seeds"] == [0, 1, 2]
+    left = agg["variants"]["dp_left"]
+    assert left["position_error_m"] == pytest.approx(0.10)
+    assert left["position_error_sem"] == pytest.approx(0.02 / 3**0.5)  # sample std 0.02, n = 3
+    assert left["rotation_error_sem"] == pytest.approx(0.04 / 3**0.5)
+    assert left["per_seed"]["1"] == {"position_error_m": 0.12, "rotation_error_rad": 0.24}
+    assert agg["acceptance"]["left_beats_base"] and agg["acceptance"]["mof_moe_at_least_best_single"]
+    assert "seed" not in agg["settings"] and agg["variants"]["dp_base"]["train_s"] == pytest.approx(11)
+    assert "±" in format_table(agg)
+    with pytest.raises(ValueError, match="same seed"):
+        aggregate_seeds([dirs[0], dirs[0]], settings)
+    other = json.loads((dirs[1] / "results.json").read_text())
+    other["settings"]["steps"] = 7
+    (dirs[1] / "results.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="more than the seed"):
+        aggregate_seeds(dirs, settings)
