@@ -9,7 +9,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mof_core.policy.config import (
     PRESETS,
@@ -26,8 +26,11 @@ from mof_core.policy.config import (
 )
 from mof_core.policy.outputs import PolicyOutput
 
+if TYPE_CHECKING:  # the torch modules are imported on first use, not with the configs
+    from mof_core.policy.mof import MoFPolicy
 
-def build_policy(config: PolicyConfig | dict[str, Any]) -> Any:
+
+def build_policy(config: PolicyConfig | dict[str, Any]) -> MoFPolicy:
     """The policy a config describes (MoF, single-frame DP, same-frame ensemble, or MoE-DP)."""
     from mof_core.policy.baselines import MoEDPPolicy
     from mof_core.policy.mof import MoFPolicy
@@ -39,7 +42,7 @@ def build_policy(config: PolicyConfig | dict[str, Any]) -> Any:
     return MoEDPPolicy(config) if config.method == "moe_dp" else MoFPolicy(config)
 
 
-def load_policy(path: str | Path, device: str = "cpu") -> Any:
+def load_policy(path: str | Path, device: str = "cpu") -> MoFPolicy:
     """A trained policy from a checkpoint (EMA weights, normalizer set): see mof_core.train.checkpoint."""
     from mof_core.train.checkpoint import load_policy as _load
 
