@@ -104,8 +104,15 @@ class Fig1Settings:
         if self.mof_canonical not in FRAME_NAMES:
             raise ValueError(f"mof_canonical must be one of {FRAME_NAMES}, got {self.mof_canonical!r}")
         for v in self.variants:
-            if SCALE_OF in v and v.split(SCALE_OF, 1)[1] not in FRAME_NAMES:
+            frame = split_scale_of(v)[1]
+            if frame is not None and frame not in FRAME_NAMES:
                 raise ValueError(f"variant {v!r}: {SCALE_OF}<frame> needs one of {FRAME_NAMES}")
+
+
+def split_scale_of(variant: str) -> tuple[str, str | None]:
+    """``VARIANT@scale_of_<frame>`` → (VARIANT, frame); a plain variant → (variant, None)."""
+    base, sep, frame = variant.partition(SCALE_OF)
+    return base, (frame if sep else None)
 
 
 def mof_variant(settings: Fig1Settings, base: str) -> str:
@@ -116,7 +123,7 @@ def mof_variant(settings: Fig1Settings, base: str) -> str:
 def run_config_for(settings: Fig1Settings, variant: str, position_scale_m: float | None = None) -> Any:
     from mof_core.train.config import RunConfig, TrainConfig, named_config
 
-    d = named_config(f"{settings.preset}:{variant.partition('@')[0]}")
+    d = named_config(f"{settings.preset}:{split_scale_of(variant)[0]}")
     policy = {**d["policy"], "lowdim_keys": LOWDIM_KEYS, **settings.policy_overrides}
     train = TrainConfig(steps=settings.steps, batch_size=settings.batch_size, lr=settings.lr,
                         warmup_steps=settings.warmup_steps, seed=settings.seed, val_episodes=settings.val_episodes,
@@ -134,6 +141,7 @@ def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = Tru
     from mof_core.data.stats import fit_normalizer
     from mof_core.data.store import EpisodeStore
     from mof_core.data.synthetic import Fig1DatasetConfig, make_fig1_store
+    from mof_core.policy.config import PolicyConfig
     from mof_core.train.action_error import evaluate_action_error, window_indices
     from mof_core.train.checkpoint import load_policy
     from mof_core.train.loop import train
@@ -146,14 +154,16 @@ def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = Tru
     store_path = out / "fig1.zarr"
     make_fig1_store(store_path, data_cfg, overwrite=True, progress=progress)
     store = EpisodeStore.open(store_path)
-    _, val_eps = split_episodes(store.n_episodes, settings.val_episodes)
+    train_eps, val_eps = split_episodes(store.n_episodes, settings.val_episodes)
     results: dict[str, Any] = {"settings": {k: v for k, v in settings.__dict__.items()}, "variants": {}}
     for variant in settings.variants:
         scale_m = None
-        if SCALE_OF in variant:
-            frame = variant.split(SCALE_OF, 1)[1]
-            probe = prepare_training(run_config_for(settings, variant.partition("@")[0]), store, progress=False)
-            scale_m = fit_normalizer(probe.sampler, [frame]).position_scale[frame]
+        base, frame = split_scale_of(variant)
+        if frame is not None:  # the scale fitted in `frame` on the training windows the variant uses
+            cfg = PolicyConfig.from_dict(run_config_for(settings, base).policy)
+            windows = SequenceSampler(store, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon, keys=cfg.obs_keys,
+                                      episodes=train_eps)
+            scale_m = fit_normalizer(windows, [frame]).position_scale[frame]
         run = run_config_for(settings, variant, scale_m)
         t0 = time.monotonic()
         setup = prepare_training(run, store, progress=False)
@@ -182,13 +192,18 @@ def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = Tru
     return results
 
 
+def load_results(path: str | Path) -> dict[str, Any]:
+    """A run's results: its ``results.json``, given the file or the run's directory."""
+    path = Path(path)
+    return json.loads((path / "results.json" if path.is_dir() else path).read_text())
+
+
 def merge_results(paths: list[str | Path], settings: Fig1Settings) -> dict[str, Any]:
     """Combine the results.json of runs that split the variants between processes (same
     settings but ``variants``): the variants in order of appearance, acceptance recomputed."""
     merged: dict[str, Any] = {"settings": None, "variants": {}}
     for path in paths:
-        path = Path(path)
-        r = json.loads((path / "results.json" if path.is_dir() else path).read_text())
+        r = load_results(path)
         own = {k: v for k, v in r["settings"].items() if k != "variants"}
         if merged["settings"] is None:
             merged["settings"] = own
@@ -204,10 +219,7 @@ def aggregate_seeds(paths: list[str | Path], settings: Fig1Settings) -> dict[str
     changes both the synthetic data and the initial weights): per variant the mean position /
     rotation error over the seeds, their standard error (sample std / √n; 0 for one seed) and the
     per-seed values; acceptance on the means. Only variants present in every run are kept."""
-    runs = []
-    for path in paths:
-        path = Path(path)
-        runs.append(json.loads((path / "results.json" if path.is_dir() else path).read_text()))
+    runs = [load_results(p) for p in paths]
     if not runs:
         raise ValueError("aggregate_seeds needs at least one run")
     seeds = [r["settings"]["seed"] for r in runs]

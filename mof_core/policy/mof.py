@@ -62,8 +62,9 @@ class DenoisingTerms:
     """What one training-style noising gives (`MoFPolicy.denoising_terms`), normalized units:
     eps (B, H, D) the canonical noise, k (B,) the steps, expert_noise (E, B, H, D) every expert's
     prediction in its frame, expert_noise_canonical the same mapped to the canonical frame,
-    weights (B, E), fused (B, H, D) = Σ_e w_e expert_noise_canonical[e], expert_targets
-    (E, B, H, D) the canonical noise in every expert's frame (the auxiliary targets)."""
+    weights (B, E), fused (B, H, D) = Σ_e w_e expert_noise_canonical[e]; `expert_targets()`
+    (E, B, H, D) the canonical noise in every expert's frame (the auxiliary targets: computed
+    only when asked, so a loss without the auxiliary term does not pay for them)."""
 
     eps: torch.Tensor
     k: torch.Tensor
@@ -71,7 +72,10 @@ class DenoisingTerms:
     expert_noise_canonical: torch.Tensor
     weights: torch.Tensor
     fused: torch.Tensor
-    expert_targets: torch.Tensor
+    plan: ExpertFramePlan
+
+    def expert_targets(self) -> torch.Tensor:
+        return self.plan.noises_to_experts(self.eps)
 
 
 def unique_expert_names(frames: tuple[str, ...]) -> tuple[str, ...]:
@@ -234,7 +238,7 @@ class MoFPolicy(nn.Module):
         w = self._weights(router_cond, k, x0)
         fused = torch.einsum("be,ebhd->bhd", w, eps_c)
         return DenoisingTerms(eps=eps, k=k, expert_noise=eps_m, expert_noise_canonical=eps_c, weights=w, fused=fused,
-                              expert_targets=plan.noises_to_experts(eps))
+                              plan=plan)
 
     def compute_loss(
         self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: str = "loop"
@@ -247,7 +251,7 @@ class MoFPolicy(nn.Module):
         t = self.denoising_terms(batch, generator, execution)
         loss_mix = F.mse_loss(t.fused, t.eps)
         if self.config.lambda_aux > 0:
-            loss_aux = ((t.expert_noise - t.expert_targets) ** 2).mean(dim=(1, 2, 3)).sum()
+            loss_aux = ((t.expert_noise - t.expert_targets()) ** 2).mean(dim=(1, 2, 3)).sum()
         else:
             loss_aux = torch.zeros((), device=t.eps.device)
         return {"loss": loss_mix + self.config.lambda_aux * loss_aux, "loss_mix": loss_mix, "loss_aux": loss_aux}

@@ -68,6 +68,6 @@ def test_expert_errors_of_an_ensemble(tmp_path: Path) -> None:
     policy.eval()
     with torch.no_grad():
         t = policy.denoising_terms(batch, torch.Generator().manual_seed(0))
-    own = ((t.expert_noise - t.expert_targets) ** 2).mean(dim=(1, 2, 3))
+    own = ((t.expert_noise - t.expert_targets()) ** 2).mean(dim=(1, 2, 3))
     canonical = ((t.expert_noise_canonical - t.eps[None]) ** 2).mean(dim=(1, 2, 3))
     torch.testing.assert_close(own, canonical, rtol=1e-4, atol=1e-6)
