@@ -6,10 +6,15 @@ the package in the ament index (`share/ament_index/resource_index/packages/mof_r
 """
 
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = "mof_ros"
+#: Every file of the shipped robot model, relative to mof_core/ (package_data needs files, not folders).
+_ROBOT_MODEL_FILES = sorted(
+    str(path.relative_to("mof_core")) for path in Path("mof_core/assets/rby1a").rglob("*") if path.is_file()
+)
 
 setup(
     name=PACKAGE,
@@ -18,9 +23,15 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
     ],
-    package_data={"mof_core": ["configs/*.json", "py.typed"], "sim_bridge": ["py.typed"], "mof_ros": ["py.typed"]},
+    # The RB-Y1 model (MJCF, meshes, licence) ships inside mof_core so an install finds it.
+    package_data={
+        "mof_core": ["configs/*.json", "py.typed", *_ROBOT_MODEL_FILES],
+        "sim_bridge": ["py.typed"],
+        "mof_ros": ["py.typed"],
+    },
     install_requires=["setuptools"],
     zip_safe=False,
     maintainer="mof developers",

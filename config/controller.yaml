@@ -14,7 +14,8 @@ controller_node:
     scheduler:
       # Hold when the newest chunk is older than this (s); a chunk this old on arrival is refused.
       chunk_timeout_s: 5.0
-      # A chunk stamped further than this ahead of the controller's clock is refused (s).
+      # A chunk stamped further than this ahead of the controller's clock is refused (s). The same
+      # tolerance applies to every sensor stamp: one clock offset, treated alike on every input.
       future_tolerance_s: 0.5
       # Largest accepted spacing of the actions of a chunk (s); the policy sends 0.2.
       max_action_dt_s: 1.0
@@ -24,6 +25,9 @@ controller_node:
       gripper_tolerance: 0.25
       # Targets further than this from the base (m) are refused: garbage, not a reach.
       max_target_distance_m: 3.0
+      # Rotation columns whose angle's sine |c1 x c2|/(|c1||c2|) is below this are refused: Gram-Schmidt
+      # would turn their tiny difference into a full axis (an error d turns the frame by ~d/sine).
+      min_rotation_column_sine: 0.01
     inputs:
       # Hold when the newest joint state / odometry / wrench is older than this (s).
       joint_state_timeout_s: 0.1
@@ -36,6 +40,15 @@ controller_node:
       odom_lookup_tolerance_s: 0.05
       # A joint measured further than this outside its limits is not trusted (rad).
       joint_limit_tolerance_rad: 0.05
+      # Odometry jump: between readings dt apart the base may move at most
+      # odom_max_speed_m_s*dt + odom_jump_margin_m and turn odom_max_yaw_rate_rad_s*dt +
+      # odom_jump_margin_rad (dt capped at odom_timeout_s). The wheels' top speed is 0.31 m/s and
+      # 1.18 rad/s; beyond the bound the odometry frame moved (relocalization, driver restart):
+      # the targets anchored in it are dropped and the robot holds until a newer chunk.
+      odom_max_speed_m_s: 0.5
+      odom_max_yaw_rate_rad_s: 2.0
+      odom_jump_margin_m: 0.02
+      odom_jump_margin_rad: 0.05
     filter:
       # First-order low-pass on the interpolated targets (Hz).
       cutoff_hz: 1.0
@@ -63,6 +76,8 @@ controller_node:
       torso_posture_weight: 200.0
       arm_posture_weight: 0.0
       joint_regularization_weight: 10.0
+      # The paper's base weights, on the base's displacement per control period in its
+      # velocity-space objective: the displacement QP applies them x dt (docs/controller.md).
       base_translation_weight: 5000.0
       base_rotation_weight: 5000.0
       # Tikhonov damping of the QP.
@@ -89,6 +104,15 @@ controller_node:
       velocity_limit_scale: 1.0
       qp_iteration_limit: 1000
       qp_primal_tolerance: 1.0e-06
+      # Acceleration bounds around the previous command, |u - u_prev| <= a_max*dt (not in the
+      # paper): without them a target stepping 5 cm jumped a joint 0 -> 1.5 rad/s in one cycle.
+      # Arms 10 rad/s^2 (below common 7-DoF arms' datasheet values), torso 5 (it carries both
+      # arms), base 1 m/s^2 and 2 rad/s^2 (top speed in 0.3-0.6 s). Joint position limits win
+      # where they brake harder; a hold still commands zero at once.
+      arm_acceleration_limit: 10.0
+      torso_acceleration_limit: 5.0
+      base_linear_acceleration_limit: 1.0
+      base_yaw_acceleration_limit: 2.0
     guard:
       # Latch when |force| or |torque| on either wrist exceeds these (N, N*m).
       force_limit_n: 120.0

@@ -3,10 +3,19 @@
 # paper's simulation setup. On the real robot the paper uses horizon 32 and replans every 3.2-3.6 s.
 policy_node:
   ros__parameters:
+    # learned: run the checkpoint below; scripted: the scripted demonstrator of `task`, planned
+    # from the live state and published as a learned policy's chunks (router topic silent).
+    policy: learned
     # Path of a checkpoint written by `mof train` (a directory with config.json + safetensors).
     checkpoint: ""
+    # policy:=scripted only: lift_tray, serving or pouring, and the chunk length.
+    task: ""
+    horizon: 16
     # cpu or cuda (cuda:0, ...): where the policy runs.
     device: cpu
+    # fp32 or bf16: the frame experts' weights at inference (stored once; bf16 keeps the denoising
+    # state and the frame maps in fp32, docs/policy.md).
+    dtype: fp32
     # Seconds of robot (sim) time between chunks; at most horizon * action_dt.
     replan_period: 1.6
     # Seconds between the actions of a chunk (the training data's action dt).
@@ -28,3 +37,7 @@ policy_node:
     camera_topic_template: /camera/{camera}/image_raw
     # Real robot only: the head point map (sensor_msgs/PointCloud2); empty: not subscribed.
     pointcloud_topic: ""
+    # Object poses (mof_msgs/ObjectPoses, base frame); subscribed only by a checkpoint (or script)
+    # that observes objects. sim_bridge_node publishes them; a pose estimator or motion capture on
+    # a real robot.
+    object_poses_topic: /mof/object_poses

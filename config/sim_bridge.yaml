@@ -7,7 +7,7 @@ sim_bridge_node:
     # held-out evaluation range (1000000, 1000001, ...).
     seed: -1
     # RB-Y1 MJCF file or MuJoCo Menagerie root; empty: $MOF_RBY1_MODEL, $MENAGERIE_ROOT, or
-    # ../shared/models/rby1a/mujoco/flat_act_v1.2.xml.
+    # the model shipped in mof_core/assets/rby1a/mujoco/flat_act_v1.2.xml.
     model_path: ""
     # true: no cameras (nothing rendered, no image topics).
     low_dim: false

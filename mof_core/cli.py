@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("mof_core.train.cli", "train a MoF policy or a baseline"),
     "eval": ("mof_core.train.eval_cli", "evaluate a checkpoint offline on an episode store"),
     "sim": ("mof_ros.sim_cli", "run the whole loop in simulation (sim + controller + policy)"),
+    "rollout": ("sim_bridge.rollout_cli", "closed-loop evaluation in one process (sim + controller + policy)"),
 }
 
 #: `mof bench <target>` -> (module, help).

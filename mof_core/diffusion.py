@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 else:
     from diffusers import DDIMScheduler
 
-from mof_core.policy.config import SchedulerConfig
+from mof_core.diffusion_config import SchedulerConfig
 
 #: (x_k (B, H, D), step index i, timestep k) → (ε̂ (B, H, D), w (B, E))
 FusedPredictor = Callable[[torch.Tensor, int, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]

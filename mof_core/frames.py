@@ -31,6 +31,10 @@ observation step:
     rel_traj  arm a: (ᵇT_a)⁻¹, each arm in its own current EE frame; the look-at point in the left
               EE frame (App. C, as the paper does on the real robot)
 
+Observations (App. B.2): `express_proprio` puts a proprioception history into an expert's
+frame after bringing every step into the newest step's base frame with the odometry
+(`base_motion_to_newest`); `express_objects` shows object poses from each arm slot of a frame.
+
 Numpy in → numpy out, torch in → torch out (same dtype, differentiable). Validation (shapes,
 NaN/inf, rigidity of T) runs at the API edge; pass ``validate=False`` inside a denoising loop
 whose transforms were validated once.
@@ -456,14 +460,21 @@ def express_proprio(
 ) -> dict[str, Array]:
     """Proprioception over the observation history re-expressed in expert `name`'s frame.
 
-    ee_left, ee_right: (..., T_obs, 4, 4) EE poses in the base frame of each step; the frame is
-    built at the newest step (index −1). Returns a dict with
+    ee_left, ee_right: (..., T_obs, 4, 4) EE poses in the base frame *of each step* b_s; the frame
+    is built at the newest step (index −1, base frame b = b_N). On a moving base an older step's
+    pose is first brought into the newest base frame with the odometry (``base_pose``, ᵒT_{b,s}):
 
-    * ``ee_left``, ``ee_right``: ᵐT_b ᵇT_ee, (..., T_obs, 4, 4);
+        ᵇT_ee,s = ᵇᴺT_{b,s} ᵇˢT_ee,s,    ᵇᴺT_{b,s} = (ᵒT_{b,N})⁻¹ ᵒT_{b,s}     (`base_motion_to_newest`)
+
+    so an EE fixed in the world shows no motion while the base drives. Without ``base_pose`` the
+    base is taken as fixed over the history (ᵇᴺT_{b,s} = I). Returns a dict with
+
+    * ``ee_left``, ``ee_right``: ᵐT_b ᵇT_ee,s, (..., T_obs, 4, 4);
     * ``gripper``: unchanged (grippers carry no frame);
     * ``base_pose`` (given the (..., T_obs, 4, 4) base poses in odom): the base motion over the
       history, ᵐT_b (ᵒT_{b,newest})⁻¹ ᵒT_{b,s}, so the newest step is ᵐT_b itself;
-    * ``head_pose`` (given (..., T_obs, 4, 4) in the base frame): ᵐT_b ᵇT_head.
+    * ``head_pose`` (given (..., T_obs, 4, 4) in the base frame of each step): ᵐT_b ᵇT_head,s
+      (brought into the newest base frame like the EE poses).
     """
     ee_left = as_array(ee_left, "ee_left")
     ee_right = as_array(ee_right, "ee_right")
@@ -472,6 +483,14 @@ def express_proprio(
     ee_left, ee_right = _check_ee(ee_left, ee_right)
     Tm = proprio_frame_transform(name, ee_left[..., -1, :, :], ee_right[..., -1, :, :], proprio_frame=proprio_frame)
     Tm_h = Tm[..., None, :, :]
+    to_newest = None
+    if base_pose is not None:
+        base_pose = as_array(base_pose, "base_pose")
+        check_rigid(base_pose, "base_pose")
+        if tuple(base_pose.shape) != tuple(ee_left.shape):
+            raise ValueError(f"base_pose must have shape {tuple(ee_left.shape)}, got {tuple(base_pose.shape)}")
+        to_newest = base_motion_to_newest(base_pose)
+        ee_left, ee_right = to_newest @ ee_left, to_newest @ ee_right
     out: dict[str, Array] = {"ee_left": Tm_h @ ee_left, "ee_right": Tm_h @ ee_right}
     if gripper is not None:
         gripper = as_array(gripper, "gripper")
@@ -481,20 +500,52 @@ def express_proprio(
                 f"gripper must have shape {(*ee_left.shape[:-2], 'g')}, got {tuple(gripper.shape)}"
             )
         out["gripper"] = gripper
-    if base_pose is not None:
-        base_pose = as_array(base_pose, "base_pose")
-        check_rigid(base_pose, "base_pose")
-        if tuple(base_pose.shape) != tuple(ee_left.shape):
-            raise ValueError(f"base_pose must have shape {tuple(ee_left.shape)}, got {tuple(base_pose.shape)}")
-        motion = invert_transforms(base_pose[..., -1:, :, :]) @ base_pose
-        out["base_pose"] = Tm_h @ motion
+    if to_newest is not None:
+        out["base_pose"] = Tm_h @ to_newest
     if head_pose is not None:
         head_pose = as_array(head_pose, "head_pose")
         check_rigid(head_pose, "head_pose")
         if tuple(head_pose.shape) != tuple(ee_left.shape):
             raise ValueError(f"head_pose must have shape {tuple(ee_left.shape)}, got {tuple(head_pose.shape)}")
-        out["head_pose"] = Tm_h @ head_pose
+        out["head_pose"] = Tm_h @ (head_pose if to_newest is None else to_newest @ head_pose)
     return out
+
+
+def base_motion_to_newest(base_pose: Array) -> Array:
+    """ᵇᴺT_{b,s} = (ᵒT_{b,N})⁻¹ ᵒT_{b,s} for base poses (..., T, 4, 4) in odometry: the base frame
+    of every step s expressed in the newest step's (N = −1; the newest is the identity). Left-multiply
+    a pose given in the base frame of step s to have it in the newest base frame."""
+    base_pose = as_array(base_pose, "base_pose")
+    check_trailing_shape(base_pose, (4, 4), "base_pose")
+    if base_pose.ndim < 3:
+        raise ValueError(f"base_pose must have shape (..., T, 4, 4), got {tuple(base_pose.shape)}")
+    return invert_transforms(base_pose[..., -1:, :, :]) @ base_pose
+
+
+def express_objects(name: str, ee_left: Array, ee_right: Array, objects: Array, *, validate: bool = True) -> Array:
+    """Object poses seen from frame `name`, one view per arm slot of that frame.
+
+    ee_left, ee_right: (..., 4, 4) EE poses in the base frame at the newest observation step;
+    objects: (..., K, 4, 4) object poses ᵇT_k in the same base frame. With ᵐT_b[a] the transform of
+    arm slot a (a = left, right) of frame `name` (`frame_transforms`, the frame that arm's actions
+    are expressed in) returns (..., 2, K, 4, 4) with
+
+        out[..., a, k] = ᵐT_b[a] ᵇT_k
+
+    e.g. left: both views in the left EE frame; base_rel: the object relative to each hand, base
+    rotation; rel_traj: the object in each hand's own frame; base: the base-frame pose twice.
+    """
+    objects = as_array(objects, "objects")
+    if validate:
+        ee_left, ee_right = _check_ee(ee_left, ee_right)
+        check_rigid(objects, "objects")
+    if objects.ndim < 3 or tuple(objects.shape[:-3]) != tuple(ee_left.shape[:-2]):
+        raise ValueError(
+            f"objects must have shape {(*ee_left.shape[:-2], 'K', 4, 4)} for EE poses {tuple(ee_left.shape)}, "
+            f"got {tuple(objects.shape)}"
+        )
+    T = frame_transforms(name, ee_left, ee_right, validate=False)  # (..., 2, 4, 4)
+    return T[..., :, None, :, :] @ objects[..., None, :, :, :]
 
 
 def pose_to_vector(P: Array) -> Array:

@@ -16,6 +16,28 @@ clock jumped back (a sim reset rewinds sim time): a chunk is due at once. `reset
 episode: the history is cleared and a chunk planned from older observations is dropped (an epoch
 counter tells `plan`'s result from before and after).
 
+A clock that jumps back is a new episode too, whether or not anyone calls `reset`: the sim
+rewinds its clock at the reset, and the supervisor's ``/mof/reset`` comes only after it (seconds
+later, on a loaded machine), so a chunk whose inference straddles the rewind, planned from the
+old episode's observations and stamped on the old clock, would otherwise carry the current epoch
+and be published "10 s in the future" for the controller. So `accept` takes the clock at
+publication time ``now``: a clock that went back since the last look starts a new epoch, and a chunk is dropped when its epoch is not the current one
+or its stamp lies ahead of the clock by more than ``future_tolerance`` (planned on a clock from
+before a rewind, however the rewind was seen):
+
+    accept(chunk, now) ⇔ chunk.epoch = epoch(now)  ∧  chunk.stamp ≤ now + future_tolerance.
+
+Objects. A checkpoint whose config names ``objects`` gets them from one more stream, ``objects``
+(`add_objects`: the poses of every named object in the base frame at the stamp, as a pose
+estimator, motion capture or the simulator publishes them), aligned, padded and refused for
+staleness by the same rules as every other stream; ``objects/<name>`` of the window is that
+object's (T_obs, 4, 4) history. A policy without objects ignores the stream.
+
+A planner that is not a learned policy (the scripted demonstrator through
+`mof_core.planner_policy.PlannerPolicy`) runs through the same runner: its chunks have mode
+``"scripted"`` and no router weights, and it may ask for ``time`` (the stamp of each observation
+step in seconds).
+
 Every way a chunk can be refused raises a `ValueError` subclass naming the reason; nothing is
 published then.
 """
@@ -42,8 +64,16 @@ from mof_core.proprio import REQUIRED_JOINTS, ProprioceptionModel
 LOWDIM_KEYS = ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos")
 JOINT_STREAM = "joint_states"
 ODOM_STREAM = "odom"
+OBJECT_STREAM = "objects"
 IMAGE_PREFIX = "images/"
 POINTS_PREFIX = "points/"
+OBJECT_PREFIX = "objects/"
+#: the observation step's stamp in seconds (for planners that follow a clock, not for learned policies).
+TIME_KEY = "time"
+#: the mode of chunks from a planner without a router (`PlannedChunk.router_per_step` is empty).
+SCRIPTED_MODE = "scripted"
+#: the frame object poses must be given in (the frame of ee_left / ee_right and of the store).
+OBJECT_FRAME = "base"
 
 
 class CheckpointMismatchError(ValueError):
@@ -62,10 +92,21 @@ class RunnerConfig:
     replan_period: float = 1.6
     max_obs_age: float = 0.5
     obs_tolerance: float | None = None
+    #: a chunk stamped further than this ahead of the clock at publication is dropped (s): it was
+    #: planned on a clock from before a rewind. A live chunk's stamp is an observation time, at
+    #: most the window's tolerance (dt/2) ahead of the clock; the controller refuses 0.5 s ahead.
+    future_tolerance: float = 0.25
+    #: the frame experts' weights' dtype at inference: "fp32" or "bf16" (weights stored once in
+    #: bf16, the denoising state and the frame maps fp32: `MoFPolicy.set_inference_dtype`)
+    dtype: str = "fp32"
 
     def __post_init__(self) -> None:
+        if self.dtype not in ("fp32", "bf16"):
+            raise ValueError(f"dtype must be 'fp32' or 'bf16', got {self.dtype!r}")
         if not self.action_dt > 0:
             raise ValueError(f"action_dt must be > 0 s, got {self.action_dt}")
+        if not self.future_tolerance >= 0:
+            raise ValueError(f"future_tolerance must be >= 0 s, got {self.future_tolerance}")
         if not self.replan_period > 0:
             raise ValueError(f"replan_period must be > 0 s, got {self.replan_period}")
         if not self.max_obs_age > 0:
@@ -119,11 +160,17 @@ class PolicyRunner:
                 f"checkpoint action layout {list(self.channel_names)} does not fit the expected layout "
                 f"{list(expected_channels)}"
             )
+        if hasattr(policy, "set_inference_dtype"):  # a learned policy (a scripted one has no weights)
+            from mof_core.policy.inference import parse_dtype
+
+            policy.set_inference_dtype(parse_dtype(self.config.dtype))
         self.horizon = int(_policy_attr(policy, "horizon"))
         self.n_obs_steps = int(_policy_attr(policy, "n_obs_steps"))
         self.obs_keys = tuple(_policy_attr(policy, "obs_keys"))
+        self.objects = tuple(str(o) for o in (getattr(policy.config, "objects", ()) or ()))
+        provided = (*LOWDIM_KEYS, TIME_KEY, *(OBJECT_PREFIX + o for o in self.objects))
         unknown = [k for k in self.obs_keys
-                   if k not in LOWDIM_KEYS and not k.startswith(IMAGE_PREFIX) and not k.startswith(POINTS_PREFIX)]
+                   if k not in provided and not k.startswith(IMAGE_PREFIX) and not k.startswith(POINTS_PREFIX)]
         if unknown:
             raise CheckpointMismatchError(f"checkpoint needs observation keys this node cannot provide: {unknown}")
         ckpt_dt = getattr(policy.config, "action_dt", None)
@@ -143,6 +190,8 @@ class PolicyRunner:
         self._point_rng = np.random.default_rng(0)
         streams = [JOINT_STREAM, ODOM_STREAM] + [IMAGE_PREFIX + c for c in self.cameras]
         streams += [POINTS_PREFIX + c for c in self.point_clouds]
+        if self.objects:
+            streams.append(OBJECT_STREAM)
         self.history = ObservationHistory(
             streams,
             ObservationHistoryConfig(
@@ -155,6 +204,8 @@ class PolicyRunner:
         self._lock = threading.Lock()
         self._epoch = 0
         self._last_stamp_ns: int | None = None
+        #: the newest clock reading seen by `note_clock` (a smaller one is a rewind)
+        self._clock_ns: int | None = None
 
     # ---------------------------------------------------------------- inputs (executor thread)
     def add_joint_state(self, stamp_ns: int, names: Sequence[str], positions: np.ndarray) -> None:
@@ -195,12 +246,57 @@ class PolicyRunner:
         with self._lock:
             self.history.add(POINTS_PREFIX + camera, stamp_ns, xyz[idx])
 
+    def add_objects(self, stamp_ns: int, names: Sequence[str], poses: np.ndarray, frame_id: str = OBJECT_FRAME) -> None:
+        """Object poses (K, 4, 4) by name, in the base frame at ``stamp_ns``; the policy's objects
+        are kept (in its order), others ignored. Refused (ObservationError, nothing kept) when a
+        policy object is missing, the frame is not the base frame, or a pose is not rigid."""
+        if not self.objects:
+            return  # a policy that does not observe objects
+        if frame_id != OBJECT_FRAME:
+            raise ObservationError(f"object poses are in frame {frame_id!r}; the policy needs {OBJECT_FRAME!r}")
+        poses = np.asarray(poses, dtype=np.float64)
+        names = list(names)
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or poses.shape[0] != len(names):
+            raise ObservationError(f"object poses must be ({len(names)}, 4, 4) for names {names}, got {poses.shape}")
+        missing = [o for o in self.objects if o not in names]
+        if missing:
+            raise ObservationError(f"object poses lack {missing} (the policy observes {list(self.objects)}, got {names})")
+        picked = poses[[names.index(o) for o in self.objects]]
+        rot = picked[:, :3, :3]
+        if not np.all(np.isfinite(picked)) or np.abs(np.einsum("kji,kjl->kil", rot, rot) - np.eye(3)).max() > 1e-5 \
+                or np.any(np.linalg.det(rot) <= 0):
+            raise ObservationError(f"object poses of {list(self.objects)} are not finite rigid transforms")
+        with self._lock:
+            self.history.add(OBJECT_STREAM, stamp_ns, picked)
+
     def reset(self) -> None:
-        """New episode: forget the history and the last chunk; drop chunks planned before."""
+        """New episode: forget the history and the last chunk; drop chunks planned before. A
+        policy with its own episode state (a planner's cursor) is told too (``reset_episode``)."""
         with self._lock:
             self.history.clear()
             self._last_stamp_ns = None
             self._epoch += 1
+        reset_episode = getattr(self.policy, "reset_episode", None)
+        if callable(reset_episode):
+            reset_episode()
+
+    def note_clock(self, now_ns: int) -> bool:
+        """Record the robot's clock; True when it went back since the last reading (a new epoch).
+
+        The history is kept: samples of the new episode that arrived before the rewind was seen
+        are valid, and each stream drops its older samples by itself when stamps go back
+        (`ObservationHistory.add`); old samples still ahead of the clock refuse a window.
+        """
+        with self._lock:
+            return self._note_clock(int(now_ns))
+
+    def _note_clock(self, now_ns: int) -> bool:
+        rewound = self._clock_ns is not None and now_ns < self._clock_ns
+        if rewound:
+            self._last_stamp_ns = None
+            self._epoch += 1
+        self._clock_ns = now_ns
+        return rewound
 
     # ---------------------------------------------------------------- planning (worker thread)
     def due(self, now_ns: int) -> bool:
@@ -208,10 +304,12 @@ class PolicyRunner:
 
         Due when no chunk was planned since the reset, or ``replan_period`` has passed on the
         robot's clock since the last chunk's stamp, or the clock went back behind that stamp (a
-        sim reset). A due chunk may still be refused by `plan` (stale observations): the node
+        sim reset). A clock earlier than the one of the previous call starts a new epoch first
+        (`note_clock`). A due chunk may still be refused by `plan` (stale observations): the node
         then tries again on its next check and logs why (throttled) instead of going quiet.
         """
         with self._lock:
+            self._note_clock(int(now_ns))  # a rewind is a new episode (module doc)
             if any(self.history.newest_stamp_ns(s) is None for s in self.history.stream_names):
                 return False
             last = self._last_stamp_ns
@@ -228,7 +326,16 @@ class PolicyRunner:
         lowdim = self.proprio.observation(REQUIRED_JOINTS, window.streams[JOINT_STREAM], window.streams[ODOM_STREAM])
         obs: dict[str, np.ndarray] = {}
         for key in self.obs_keys:
-            obs[key] = (lowdim[key] if key in LOWDIM_KEYS else window.streams[key])[None]
+            if key in LOWDIM_KEYS:
+                value = lowdim[key]
+            elif key == TIME_KEY:
+                value = np.asarray(window.step_times_ns, dtype=np.float64) / 1e9
+            elif key.startswith(OBJECT_PREFIX):
+                k = self.objects.index(key[len(OBJECT_PREFIX):])
+                value = window.streams[OBJECT_STREAM][:, k].astype(np.float32)
+            else:
+                value = window.streams[key]
+            obs[key] = value[None]
         return obs
 
     def plan(self, now_ns: int) -> PlannedChunk:
@@ -248,24 +355,36 @@ class PolicyRunner:
         )
         return chunk
 
-    def accept(self, chunk: PlannedChunk) -> bool:
-        """Record ``chunk`` as the last one; False (drop it) when a reset happened since it was planned."""
+    def accept(self, chunk: PlannedChunk, now_ns: int | None = None) -> bool:
+        """Record ``chunk`` as the last one, or False (drop it): see the module doc.
+
+        ``now_ns``: the clock at publication (None: only the epoch is checked). Dropped when a
+        reset happened since it was planned, when the clock went back since (a rewind), or when
+        its stamp is ahead of ``now_ns`` by more than ``future_tolerance``.
+        """
         with self._lock:
+            if now_ns is not None:
+                self._note_clock(int(now_ns))
             if chunk.epoch != self._epoch:
+                return False
+            if now_ns is not None and chunk.stamp_ns > int(now_ns) + round(self.config.future_tolerance * 1e9):
                 return False
             self._last_stamp_ns = chunk.stamp_ns
             return True
 
     def _check_output(self, out: Any) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], str]:
         actions = _to_numpy(getattr(out, "actions", None), "actions")
-        weights = _to_numpy(getattr(out, "router_weights", None), "router_weights")
-        names = tuple(getattr(out, "expert_names", ()) or ())
         mode = str(getattr(out, "mode", ""))
+        raw_weights = getattr(out, "router_weights", None)
+        weights = np.zeros((1, 0, 0)) if mode == SCRIPTED_MODE and raw_weights is None else _to_numpy(raw_weights, "router_weights")
+        names = tuple(getattr(out, "expert_names", ()) or ())
         dim = len(self.channel_names)
         if actions.shape != (1, self.horizon, dim):
             raise PolicyOutputError(f"policy actions have shape {actions.shape}, expected (1, {self.horizon}, {dim})")
         if not np.all(np.isfinite(actions)):
             raise PolicyOutputError("policy actions contain NaN or inf")
+        if mode == SCRIPTED_MODE:  # a planner: no router, nothing to report
+            return actions[0].astype(np.float64), np.zeros((0, 0)), (), mode
         if weights.ndim != 3 or weights.shape[0] != 1 or weights.shape[2] != len(names) or not names:
             raise PolicyOutputError(
                 f"router weights have shape {weights.shape}, expected (1, steps, {len(names)} experts {list(names)})"

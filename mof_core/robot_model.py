@@ -66,23 +66,12 @@ TOOL_CENTRE_DEPTH = 0.23
 #: SDK's URDF. `wheel_geometry_from_model` recomputes both from an MJCF file (a test compares).
 WHEEL_RADIUS = 0.1
 WHEEL_SEPARATION = 0.53
-
-
-def wheel_velocities(forward: float, yaw_rate: float) -> tuple[float, float]:
-    """Joint velocities (right_wheel, left_wheel) in rad/s for a base twist (v m/s, ω rad/s).
-
-    Differential drive: a wheel at y rolls at v - ω·y, so the right one (y = -W/2) at v + ω·W/2
-    and the left one at v - ω·W/2; both wheel joint axes point along -y, so rolling forward is a
-    negative joint velocity: q̇ = -v_wheel / r.
-    """
-    half = WHEEL_SEPARATION / 2.0
-    return -(forward + yaw_rate * half) / WHEEL_RADIUS, -(forward - yaw_rate * half) / WHEEL_RADIUS
-
-
-def base_twist_from_wheels(right: float, left: float) -> tuple[float, float]:
-    """Inverse of `wheel_velocities`: (v, ω) of the base from the wheel joint velocities."""
-    v_r, v_l = -right * WHEEL_RADIUS, -left * WHEEL_RADIUS
-    return (v_r + v_l) / 2.0, (v_r - v_l) / WHEEL_SEPARATION
+#: Axle centre (x, y) in the base frame (m), and the sign σ = (a × ẑ)·x̂ of each wheel joint's axis
+#: a (right, left): both axes are -y, so a positive wheel rate drives backwards. The kinematics
+#: of the drive live in `mof_core.control.base_drive.DifferentialDrive` (`.rby1()` is built from
+#: these; `.from_model()` reads them off a model, and a test checks the two agree).
+WHEEL_AXLE_CENTRE = (0.228, 0.0)
+WHEEL_AXIS_SIGNS = (-1.0, -1.0)
 
 
 @dataclass(frozen=True)
@@ -154,8 +143,9 @@ HOME_POSITIONS: dict[str, float] = {
 
 _MENAGERIE_SUBDIR = "rainbow_robotics_rby1"
 _MENAGERIE_FILES = ("rby1.xml", "scene.xml")
-_REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-DEFAULT_MODEL_PATH = _REPO_ROOT.parent / "shared" / "models" / "rby1a" / "mujoco" / "flat_act_v1.2.xml"
+#: The model shipped inside the package (mof_core/assets/rby1a/, upstream and licence in its
+#: README.md): a clone or an install of mof needs nothing beside it.
+DEFAULT_MODEL_PATH = pathlib.Path(__file__).resolve().parent / "assets" / "rby1a" / "mujoco" / "flat_act_v1.2.xml"
 
 
 def _from_menagerie_root(root: pathlib.Path) -> pathlib.Path | None:
@@ -183,9 +173,9 @@ def resolve_model_path(path: str | os.PathLike[str] | None = None) -> pathlib.Pa
     """Find the RB-Y1 MJCF file; never downloads.
 
     Order: ``path`` (an MJCF file or a MuJoCo Menagerie root), else ``$MOF_RBY1_MODEL`` (same),
-    else ``$MENAGERIE_ROOT/rainbow_robotics_rby1/rby1.xml``, else the repository's neighbour
-    ``../shared/models/rby1a/mujoco/flat_act_v1.2.xml``. Raises FileNotFoundError naming every
-    option when none holds a model.
+    else ``$MENAGERIE_ROOT/rainbow_robotics_rby1/rby1.xml``, else the model shipped in this
+    package, ``mof_core/assets/rby1a/mujoco/flat_act_v1.2.xml`` (`DEFAULT_MODEL_PATH`). Raises
+    FileNotFoundError naming every option when none holds a model.
     """
     if path is not None and str(path) != "":
         return _resolve_explicit(pathlib.Path(path).expanduser(), "model path")
@@ -231,24 +221,15 @@ def qpos_mujoco_to_pinocchio(qpos: np.ndarray) -> np.ndarray:
     return q
 
 
-def _quat_wxyz_to_matrix(quat: np.ndarray) -> np.ndarray:
-    w, x, y, z = (float(c) for c in quat / np.linalg.norm(quat))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def qvel_mujoco_to_pinocchio(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     """MuJoCo qvel → Pinocchio v: free-joint linear velocity world → base frame (v_b = Rᵀ v_w).
 
     The angular part is in the base frame in both libraries.
     """
     qvel = np.asarray(qvel, dtype=float)
-    rot = _quat_wxyz_to_matrix(np.asarray(qpos, dtype=float)[3:7])
+    from mof_core.rotation import quaternion_to_matrix  # imported here: it brings torch
+
+    rot = quaternion_to_matrix(np.asarray(qpos, dtype=float)[3:7])  # MuJoCo's (w, x, y, z)
     v = qvel.copy()
     v[:3] = rot.T @ qvel[:3]
     return v

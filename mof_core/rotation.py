@@ -34,7 +34,11 @@ import torch
 #: serves both backends under mypy).
 Array = TypeVar("Array", bound=Any)
 
-#: Smallest vector norm Gram-Schmidt accepts (a clean prediction is far from it).
+#: Smallest vector norm Gram-Schmidt accepts: a guard against dividing by (near) zero, not a
+#: validation tolerance (it is below float32 resolution, and the frame math must stay exact for
+#: any input it can represent). Input that must name a usable rotation (a chunk the controller
+#: executes) is checked with a tolerance that means something in `mof_core.control.chunk`
+#: (``scheduler.min_rotation_column_sine``).
 DEGENERATE_NORM = 1e-9
 
 

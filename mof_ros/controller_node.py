@@ -16,30 +16,46 @@ config/controller.yaml with ``--ros-args --params-file``. The timer runs on the 
 
 The node converts messages (mof_ros.messages) and calls the core; a message the converters refuse
 is reported to the core, which holds the robot and says why on /wbc/status.
+
+Threads: the 100 Hz timer (with /clock and the services, in the node's default callback group),
+the sensor subscriptions and the chunk subscription run in three mutually exclusive callback
+groups on a `MultiThreadedExecutor`, so converting an input never delays a control cycle; one
+lock makes each call into the core atomic. The chunk arrives serialized (``raw=True``) and is
+refused by its byte size before it is deserialized: a 40 MB chunk costs the time to take its
+bytes, not the 0.6 s of converting them. Python's garbage collector runs after each cycle's
+command is published, not inside a cycle (`mof_core.control.gc_policy.OutOfLoopCollector`).
 """
 
 from __future__ import annotations
 
 import re
 import sys
+import threading
 
 from geometry_msgs.msg import WrenchStamped
 from mof_msgs.msg import ActionChunk, ControllerStatus
 from nav_msgs.msg import Odometry
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from mof_core import robot_model
-from mof_core.control.chunk import ActionChunkData
+from mof_core.control.chunk import SUPPORTED_LAYOUTS, ActionChunkData
 from mof_core.control.config import NODE_NAME, ControllerConfig
 from mof_core.control.controller import TRACKING, WholeBodyController
+from mof_core.control.gc_policy import OutOfLoopCollector
 from mof_ros import messages
+from mof_ros.parameters import declare_parameters, node_specs
 from mof_ros.runtime import run_node
 
 _NS = 1e-9
 _NUMBERS = re.compile(r"-?\d+(\.\d+)?")
+#: Bytes a serialized chunk may take beyond its float32 actions (header, frame ids, channel names).
+_CHUNK_OVERHEAD_BYTES = 64 * 1024
 
 
 class ControllerNode(Node):
@@ -47,18 +63,24 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        defaults = ControllerConfig().to_flat()
-        for name, value in defaults.items():
-            self.declare_parameter(name, value)
-        flat = {name: self.get_parameter(name).value for name in defaults}
+        # descriptors (description, range, read-only), checked parameter files: mof_ros.parameters
+        flat = declare_parameters(self, node_specs(NODE_NAME, ControllerConfig().to_flat(), "controller.yaml"))
         self.config = ControllerConfig.from_flat(flat)  # ValueError names a bad parameter
         self.controller = WholeBodyController(self.config)
+        # Every call into the core holds this lock; conversions happen outside it.
+        self._lock = threading.Lock()
+        max_dim = max(layout.dim for layout in SUPPORTED_LAYOUTS)
+        self._max_chunk_values = self.config.scheduler.max_horizon * max_dim
+        self._max_chunk_bytes = 4 * self._max_chunk_values + _CHUNK_OVERHEAD_BYTES
         reliable = QoSProfile(depth=10)
-        self.create_subscription(ActionChunk, "/mof/action_chunk", self._on_chunk, reliable)
-        self.create_subscription(JointState, "/joint_states", self._on_joint_states, qos_profile_sensor_data)
-        self.create_subscription(Odometry, "/odom", self._on_odom, qos_profile_sensor_data)
-        self.create_subscription(WrenchStamped, "/left_ee/wrench", self._on_left_wrench, qos_profile_sensor_data)
-        self.create_subscription(WrenchStamped, "/right_ee/wrench", self._on_right_wrench, qos_profile_sensor_data)
+        chunks = MutuallyExclusiveCallbackGroup()
+        sensors = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(ActionChunk, "/mof/action_chunk", self._on_chunk_bytes, reliable, callback_group=chunks, raw=True)
+        sensor_qos = qos_profile_sensor_data
+        self.create_subscription(JointState, "/joint_states", self._on_joint_states, sensor_qos, callback_group=sensors)
+        self.create_subscription(Odometry, "/odom", self._on_odom, sensor_qos, callback_group=sensors)
+        self.create_subscription(WrenchStamped, "/left_ee/wrench", self._on_left_wrench, sensor_qos, callback_group=sensors)
+        self.create_subscription(WrenchStamped, "/right_ee/wrench", self._on_right_wrench, sensor_qos, callback_group=sensors)
         self.command_pub = self.create_publisher(JointState, "/wbc/joint_command", reliable)
         self.status_pub = self.create_publisher(ControllerStatus, "/wbc/status", reliable)
         self.create_service(Trigger, "/wbc/reset_guard", self._on_reset_guard)
@@ -67,6 +89,9 @@ class ControllerNode(Node):
         self._cycle = 0
         self._last_log_key = ""
         self.timer = self.create_timer(self.config.dt, self._on_timer)
+        # Start-up objects frozen, automatic collection off: `_on_timer` collects after publishing.
+        self._collector = OutOfLoopCollector()
+        self._collector.enter()
         self.get_logger().info(
             f"controller at {self.config.rate_hz:g} Hz, model {self.config.model_path or 'default'}, "
             f"guard {self.config.guard.force_limit_n:g} N / {self.config.guard.torque_limit_nm:g} N·m"
@@ -76,12 +101,39 @@ class ControllerNode(Node):
         return self.get_clock().now().nanoseconds * _NS
 
     # ---------------------------------------------------------------------------- inputs
+    def _refuse_chunk(self, reason: str) -> None:
+        with self._lock:
+            self.controller.input_fault("chunk", reason)
+        self.get_logger().warn(f"action chunk refused: {reason}")
+
+    def _on_chunk_bytes(self, serialized: bytes) -> None:
+        """The serialized chunk: refused by its size before anything is converted."""
+        if len(serialized) > self._max_chunk_bytes:
+            self._refuse_chunk(
+                f"chunk too large: {len(serialized)} bytes, more than scheduler.max_horizon "
+                f"{self.config.scheduler.max_horizon} × {self._max_chunk_values // self.config.scheduler.max_horizon} "
+                f"float32 actions allow ({self._max_chunk_bytes} bytes)"
+            )
+            return
+        try:
+            msg = deserialize_message(serialized, ActionChunk)
+        except Exception as exc:  # a malformed CDR buffer
+            self._refuse_chunk(f"chunk could not be deserialized: {exc}")
+            return
+        self._on_chunk(msg)
+
     def _on_chunk(self, msg: ActionChunk) -> None:
+        n = len(msg.actions)
+        if n != int(msg.horizon) * int(msg.action_dim) or n > self._max_chunk_values:
+            self._refuse_chunk(
+                f"chunk too large or inconsistent: {n} actions for horizon×action_dim = "
+                f"{msg.horizon}×{msg.action_dim} (at most {self._max_chunk_values})"
+            )
+            return
         try:
             data = messages.action_chunk_from_msg(msg)
         except ValueError as exc:
-            self.controller.input_fault("chunk", str(exc))
-            self.get_logger().warn(f"action chunk refused: {exc}")
+            self._refuse_chunk(str(exc))
             return
         chunk = ActionChunkData(
             stamp=data.stamp_ns * _NS,
@@ -92,7 +144,8 @@ class ControllerNode(Node):
             actions=data.actions,
             frame_id=data.frame_id,
         )
-        reason = self.controller.submit_chunk(chunk, self._now())
+        with self._lock:
+            reason = self.controller.submit_chunk(chunk, self._now())
         if reason:
             self.get_logger().warn(f"action chunk refused: {reason}")
 
@@ -100,17 +153,21 @@ class ControllerNode(Node):
         try:
             data = messages.joint_state_from_msg(msg)
         except ValueError as exc:
-            self.controller.input_fault("joint_states", str(exc))
+            with self._lock:
+                self.controller.input_fault("joint_states", str(exc))
             return
-        self.controller.set_joint_state(data.stamp_ns * _NS, data.names, data.position)
+        with self._lock:
+            self.controller.set_joint_state(data.stamp_ns * _NS, data.names, data.position)
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
             data = messages.odometry_from_msg(msg)
         except ValueError as exc:
-            self.controller.input_fault("odom", str(exc))
+            with self._lock:
+                self.controller.input_fault("odom", str(exc))
             return
-        self.controller.set_odom(data.stamp_ns * _NS, data.pose)
+        with self._lock:
+            self.controller.set_odom(data.stamp_ns * _NS, data.pose)
 
     def _on_left_wrench(self, msg: WrenchStamped) -> None:
         self._on_wrench("left", msg)
@@ -122,17 +179,20 @@ class ControllerNode(Node):
         try:
             stamp_ns, wrench = messages.wrench_from_msg(msg)
         except ValueError as exc:
-            self.controller.input_fault(f"{side}_wrench", str(exc))
+            with self._lock:
+                self.controller.input_fault(f"{side}_wrench", str(exc))
             return
         expected = robot_model.EE_FRAMES[side].name
-        if msg.header.frame_id not in (expected, ""):
-            self.controller.input_fault(f"{side}_wrench", f"frame_id {msg.header.frame_id!r}, expected {expected!r}")
-            return
-        self.controller.set_wrench(side, stamp_ns * _NS, wrench[:3], wrench[3:])
+        with self._lock:
+            if msg.header.frame_id not in (expected, ""):
+                self.controller.input_fault(f"{side}_wrench", f"frame_id {msg.header.frame_id!r}, expected {expected!r}")
+                return
+            self.controller.set_wrench(side, stamp_ns * _NS, wrench[:3], wrench[3:])
 
     def _on_reset_guard(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        was = self.controller.guard.latched
-        self.controller.reset_guard()
+        with self._lock:
+            was = self.controller.guard.latched
+            self.controller.reset_guard()
         response.success = True
         response.message = "guard released" if was else "guard was not latched"
         self.get_logger().info(f"/wbc/reset_guard: {response.message}")
@@ -141,16 +201,20 @@ class ControllerNode(Node):
     # ---------------------------------------------------------------------------- cycle
     def _on_timer(self) -> None:
         now_msg = self.get_clock().now()
-        try:
-            out = self.controller.step(now_msg.nanoseconds * _NS)
-        except Exception as exc:  # a bug must not leave the last velocities applied: hold
-            self.get_logger().error(f"controller step failed, holding: {type(exc).__name__}: {exc}")
-            out = self.controller.fail_safe(now_msg.nanoseconds * _NS, f"internal error: {type(exc).__name__}: {exc}")
-        if out.command_valid:  # before the first chunk there is no gripper command to hold
+        with self._lock:  # `step` overwrites one output object: read it before releasing
+            try:
+                out = self.controller.step(now_msg.nanoseconds * _NS)
+            except Exception as exc:  # a bug must not leave the last velocities applied: hold
+                self.get_logger().error(f"controller step failed, holding: {type(exc).__name__}: {exc}")
+                out = self.controller.fail_safe(now_msg.nanoseconds * _NS, f"internal error: {type(exc).__name__}: {exc}")
+            valid = out.command_valid
+            velocity = out.velocity.tolist()
+            position = [*out.position.tolist(), *out.gripper.tolist()]
+        if valid:  # before the first chunk there is no gripper command to hold
             cmd = self._command
             cmd.header.stamp = now_msg.to_msg()
-            cmd.velocity = [*out.velocity.tolist(), 0.0, 0.0]
-            cmd.position = [*out.position.tolist(), *out.gripper.tolist()]
+            cmd.velocity = [*velocity, 0.0, 0.0]
+            cmd.position = position
             self.command_pub.publish(cmd)
         status = out.status
         key = status.mode + ":" + _NUMBERS.sub("#", status.reason)
@@ -163,6 +227,7 @@ class ControllerNode(Node):
         self._cycle += 1
         if self._cycle % self.config.status_every_n_cycles == 0:
             self.status_pub.publish(self._status_msg(status, now_msg))
+        self._collector.after_cycle()  # the command is out: the rest of the period is slack
 
     def _status_msg(self, status, now_msg) -> ControllerStatus:
         msg = ControllerStatus()
@@ -184,7 +249,8 @@ class ControllerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(ControllerNode, args)
+    # Threads: control (timer, clock, services), sensors, chunks; one spare for the parameter services.
+    return run_node(ControllerNode, args, executor_factory=lambda: MultiThreadedExecutor(num_threads=4))
 
 
 if __name__ == "__main__":

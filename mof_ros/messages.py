@@ -12,7 +12,10 @@ Conventions:
 - Poses are 4x4 homogeneous matrices ``T = [[R, p], [0, 1]]`` (float64). ROS quaternions are
   (x, y, z, w); the conversion uses Shepperd's method so it is stable for every rotation.
 - An ActionChunk's ``actions`` is ``horizon × action_dim`` row-major float32 (mof_msgs doc):
-  action i is due at ``stamp + i·dt``, expressed in ``frame_id`` at ``stamp``.
+  action i is due at ``stamp + i·dt``, expressed in ``header.frame_id`` at ``stamp`` (the one
+  frame field, as in every stamped ROS message).
+- ObjectPoses carries named poses in ``header.frame_id`` ("base" in this stack: the base frame at
+  the stamp); quaternions go through `mof_core.rotation` (the project's one conversion).
 - RouterWeights ``weights`` is the late-phase mean of ``per_step`` (steps × experts, row-major)
   over its last `LATE_PHASE_STEPS` rows, exactly as the paper's router analysis defines it.
 """
@@ -25,9 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
-from mof_msgs.msg import ActionChunk, RouterWeights
+from mof_msgs.msg import ActionChunk, ObjectPoses, RouterWeights
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
+
+from mof_core import rotation
 
 #: how many of the last denoising steps the late-phase router mean averages (paper, App. Router).
 LATE_PHASE_STEPS = 4
@@ -53,51 +58,26 @@ def ns_to_stamp(stamp_ns: int) -> Time:
 
 # ----------------------------------------------------------------------------------- quaternions
 def quaternion_xyzw_to_matrix(q: Sequence[float] | np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) → 3x3 rotation matrix.
+    """Unit quaternion (x, y, z, w), ROS's order → 3x3 rotation matrix.
 
-    The quaternion is normalised first; a zero or non-finite quaternion raises `ValueError`.
-    ``R = I + 2w[v]× + 2[v]×²`` with v = (x, y, z).
+    The quaternion is normalised first; a zero or non-finite quaternion raises `ValueError`. The
+    math is `mof_core.rotation.quaternion_to_matrix` (one implementation in the house).
     """
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (4,) or not np.all(np.isfinite(q)):
         raise ValueError(f"quaternion must be 4 finite numbers (x, y, z, w), got {q!r}")
-    n = float(np.linalg.norm(q))
-    if n < 1e-9:
+    if float(np.linalg.norm(q)) < 1e-9:
         raise ValueError("quaternion has zero norm")
-    x, y, z, w = q / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return np.asarray(rotation.quaternion_to_matrix(q, scalar_first=False), dtype=np.float64)
 
 
-def matrix_to_quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
-    """3x3 rotation matrix → unit quaternion (x, y, z, w) with w ≥ 0 (Shepperd's method).
-
-    Picks the largest of (trace, R00, R11, R22) as the pivot so no division is by a small number.
-    """
-    r = np.asarray(rotation, dtype=np.float64)
+def matrix_to_quaternion_xyzw(rotation_matrix: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix → unit quaternion (x, y, z, w) with w ≥ 0
+    (`mof_core.rotation.matrix_to_quaternion`, Shepperd's method)."""
+    r = np.asarray(rotation_matrix, dtype=np.float64)
     if r.shape != (3, 3) or not np.all(np.isfinite(r)):
         raise ValueError(f"rotation must be a finite 3x3 matrix, got shape {r.shape}")
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
-    pivot = int(np.argmax([trace, r[0, 0], r[1, 1], r[2, 2]]))
-    if pivot == 0:
-        s = 2.0 * np.sqrt(max(trace + 1.0, 0.0))
-        q = np.array([(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4])
-    elif pivot == 1:
-        s = 2.0 * np.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
-        q = np.array([s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s])
-    elif pivot == 2:
-        s = 2.0 * np.sqrt(max(1.0 + r[1, 1] - r[0, 0] - r[2, 2], 0.0))
-        q = np.array([(r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s])
-    else:
-        s = 2.0 * np.sqrt(max(1.0 + r[2, 2] - r[0, 0] - r[1, 1], 0.0))
-        q = np.array([(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4, (r[1, 0] - r[0, 1]) / s])
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+    return np.asarray(rotation.matrix_to_quaternion(r, scalar_first=False), dtype=np.float64)
 
 
 # ---------------------------------------------------------------------------------- action chunk
@@ -138,7 +118,7 @@ def _check_chunk(actions: np.ndarray, channel_names: Sequence[str], dt: float, f
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a positive finite number of seconds, got {dt}")
     if not frame_id:
-        raise ValueError("frame_id must name the base frame the actions are expressed in")
+        raise ValueError("header.frame_id must name the base frame the actions are expressed in")
 
 
 def action_chunk_to_msg(
@@ -150,7 +130,6 @@ def action_chunk_to_msg(
     msg = ActionChunk()
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = frame_id
-    msg.frame_id = frame_id
     msg.dt = float(dt)
     msg.horizon = int(actions.shape[0])
     msg.action_dim = int(actions.shape[1])
@@ -168,7 +147,7 @@ def action_chunk_from_msg(msg: ActionChunk) -> ActionChunkData:
             f"ActionChunk.actions has {flat.size} values, expected horizon*action_dim = {horizon}*{dim}"
         )
     actions = flat.reshape(horizon, dim)
-    frame_id = msg.frame_id or msg.header.frame_id
+    frame_id = msg.header.frame_id
     names = tuple(msg.channel_names)
     _check_chunk(actions, names, float(msg.dt), frame_id)
     return ActionChunkData(
@@ -519,3 +498,77 @@ def pointcloud_from_msg(msg: PointCloud2) -> tuple[int, str, np.ndarray]:
     xyz = np.stack([rows[:, offsets[a] : offsets[a] + 4].copy().view("<f4")[:, 0] for a in "xyz"], axis=1)
     xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
     return stamp_to_ns(msg.header.stamp), msg.header.frame_id, xyz
+
+
+# ---------------------------------------------------------------------------------- object poses
+@dataclass(frozen=True)
+class ObjectPosesData:
+    """Named object poses: ``poses`` (K, 4, 4) float64, ``poses[i]`` the pose of ``names[i]`` in
+    ``frame_id`` at ``stamp_ns``."""
+
+    stamp_ns: int
+    frame_id: str
+    names: tuple[str, ...]
+    poses: np.ndarray
+
+
+def _check_object_names(names: Sequence[str], n_poses: int) -> tuple[str, ...]:
+    names = tuple(str(n) for n in names)
+    if len(names) != n_poses:
+        raise ValueError(f"ObjectPoses has {len(names)} names but {n_poses} poses")
+    if len(set(names)) != len(names) or any(not n for n in names):
+        raise ValueError(f"ObjectPoses names must be distinct and non-empty, got {list(names)}")
+    return names
+
+
+def object_poses_to_msg(names: Sequence[str], poses: np.ndarray, stamp_ns: int, frame_id: str = "base") -> ObjectPoses:
+    """Names and (K, 4, 4) rigid poses in ``frame_id`` → mof_msgs/ObjectPoses."""
+    from geometry_msgs.msg import Pose
+
+    from mof_core.rotation import matrix_to_quaternion
+
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"object poses must be (K, 4, 4), got shape {poses.shape}")
+    names = _check_object_names(names, poses.shape[0])
+    for name, pose in zip(names, poses):
+        _check_pose(pose, f"pose of object {name!r}")
+    if not frame_id:
+        raise ValueError("ObjectPoses frame_id must name the frame of the poses")
+    msg = ObjectPoses()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.names = list(names)
+    quats = matrix_to_quaternion(poses[:, :3, :3], scalar_first=False) if len(names) else np.zeros((0, 4))
+    out = []
+    for pose, q in zip(poses, quats):
+        m = Pose()
+        m.position.x, m.position.y, m.position.z = (float(v) for v in pose[:3, 3])
+        m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w = (float(v) for v in q)
+        out.append(m)
+    msg.poses = out
+    return msg
+
+
+def object_poses_from_msg(msg: ObjectPoses) -> ObjectPosesData:
+    """Read an ObjectPoses: (K, 4, 4) poses (quaternions normalised); ValueError naming what is wrong."""
+    from mof_core.rotation import quaternion_to_matrix
+
+    names = _check_object_names(msg.names, len(msg.poses))
+    if not msg.header.frame_id:
+        raise ValueError("ObjectPoses header.frame_id is empty: the frame of the poses is unknown")
+    poses = np.tile(np.eye(4), (len(names), 1, 1))
+    if names:
+        p = np.array([[m.position.x, m.position.y, m.position.z] for m in msg.poses], dtype=np.float64)
+        q = np.array([[m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w] for m in msg.poses],
+                     dtype=np.float64)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+            bad = [n for n, pi, qi in zip(names, p, q) if not (np.all(np.isfinite(pi)) and np.all(np.isfinite(qi)))]
+            raise ValueError(f"ObjectPoses pose of {bad[0]!r} is not finite")
+        norms = np.linalg.norm(q, axis=1)
+        if np.any(norms < 1e-9):
+            raise ValueError(f"ObjectPoses orientation of {names[int(np.argmin(norms))]!r} has zero norm")
+        poses[:, :3, :3] = quaternion_to_matrix(q, scalar_first=False)
+        poses[:, :3, 3] = p
+    return ObjectPosesData(stamp_to_ns(msg.header.stamp), str(msg.header.frame_id), names, poses)
+

@@ -4,16 +4,34 @@
   file lock for as long as the caller needs it, so concurrent runs (two `mof sim`, a test run
   beside a main job) never see each other's DDS traffic.
 - `stop_process`: SIGINT (a node's clean stop), wait, then SIGKILL, by the child's own PID.
+- Children that die with their supervisor, by two independent means, so that no node is left
+  running (still publishing) when the supervisor is killed, SIGKILL included:
+
+  1. `die_with_parent`: a ``preexec_fn`` that sets the kernel's parent-death signal
+     (``prctl(PR_SET_PDEATHSIG, SIGTERM)``, Linux) in the child before it execs the node, so
+     the kernel sends SIGTERM the moment the supervisor's thread that started it ends; rclpy
+     handles SIGTERM like SIGINT (the node's own clean shutdown). It survives ``execve``.
+  2. A watchdog pipe (`ParentPipe`, any POSIX system): the supervisor keeps the write end of a
+     pipe, each child inherits the read end (its number in ``$MOF_PARENT_FD``); the write end
+     closes whenever the supervisor process ends, however it ends, so the child's
+     `watch_parent` thread reads end-of-file and stops its process (SIGTERM to itself, then
+     ``os._exit`` after a grace period if the clean stop hangs). It also covers what the death
+     signal misses: a supervisor whose starting thread ends while the process lives on is not
+     dead, and a child that reset its death signal is still watched.
 """
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import os
 import random
 import signal
 import subprocess
-from collections.abc import Iterable, Iterator
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
 
@@ -53,3 +71,119 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
             proc.kill()
             proc.wait(timeout=5)
     return proc.returncode
+
+
+# ------------------------------------------------------------------- children die with their parent
+#: prctl option number (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
+#: environment variable naming the child's read end of the watchdog pipe.
+PARENT_FD_ENV = "MOF_PARENT_FD"
+#: seconds a child waits, after SIGTERM to itself, before it exits hard (its clean stop hung).
+WATCHDOG_GRACE_S = 10.0
+
+
+def die_with_parent(sig: signal.Signals = signal.SIGTERM) -> Callable[[], None] | None:
+    """A ``preexec_fn`` for `subprocess.Popen` that makes the child get ``sig`` when its parent dies.
+
+    Linux only (None elsewhere: the watchdog pipe still applies). The death signal fires when the
+    *thread* that forked the child ends, so start children from a thread that lives as long as
+    the supervisor (the main thread). If the parent died between fork and prctl, the child
+    signals itself at once (``getppid()`` no longer names the parent).
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up before fork: the child only calls it
+    parent = os.getpid()
+    signum = int(sig)
+
+    def preexec() -> None:
+        if prctl(_PR_SET_PDEATHSIG, signum, 0, 0, 0) != 0:
+            os._exit(126)  # cannot promise to die with the parent: do not start at all
+        if os.getppid() != parent:
+            os.kill(os.getpid(), signum)
+
+    return preexec
+
+
+class ParentPipe:
+    """The supervisor's side of the watchdog pipe (see module doc).
+
+    ``child_env(env)`` adds ``$MOF_PARENT_FD``; ``pass_fds`` goes to `subprocess.Popen`. The
+    write end stays open in this process only (``os.pipe`` fds are close-on-exec, and only the
+    read end is passed), so the children read end-of-file exactly when this process ends or
+    `close` is called.
+    """
+
+    def __init__(self) -> None:
+        self.read_fd, self.write_fd = os.pipe()
+
+    @property
+    def pass_fds(self) -> tuple[int, ...]:
+        return (self.read_fd,)
+
+    def child_env(self, env: dict[str, str]) -> dict[str, str]:
+        return {**env, PARENT_FD_ENV: str(self.read_fd)}
+
+    def close(self) -> None:
+        for fd in (self.write_fd, self.read_fd):
+            with suppress(OSError):
+                os.close(fd)
+
+
+def watch_parent(
+    fd: int | None = None, on_parent_gone: Callable[[], None] | None = None, grace_s: float = WATCHDOG_GRACE_S
+) -> threading.Thread | None:
+    """In a child: stop this process when the supervisor's end of the watchdog pipe closes.
+
+    ``fd`` defaults to ``$MOF_PARENT_FD`` (removed from the environment, so grandchildren do not
+    think they are watched); None when there is none (a node started by hand). On end-of-file
+    it calls ``on_parent_gone`` (default: SIGTERM to this process, the node's clean shutdown)
+    and, if the process still lives ``grace_s`` later, exits with status 1.
+    """
+    if fd is None:
+        value = os.environ.pop(PARENT_FD_ENV, "")
+        if not value:
+            return None
+        try:
+            fd = int(value)
+            os.fstat(fd)
+        except (ValueError, OSError):
+            print(f"mof: ignoring {PARENT_FD_ENV}={value!r}: not an open file descriptor", file=sys.stderr, flush=True)
+            return None
+    watched = fd
+
+    def stop() -> None:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    def run() -> None:
+        while True:
+            try:
+                data = os.read(watched, 1)
+            except InterruptedError:
+                continue
+            except OSError:
+                data = b""
+            if not data:
+                break
+        print(f"mof: the supervisor of pid {os.getpid()} is gone: stopping", file=sys.stderr, flush=True)
+        (on_parent_gone or stop)()
+        time.sleep(grace_s)
+        os._exit(1)
+
+    thread = threading.Thread(target=run, name="mof-parent-watchdog", daemon=True)
+    thread.start()
+    return thread
+
+
+def process_alive(pid: int) -> bool:
+    """Whether ``pid`` names a live process (a zombie counts as gone: it runs nothing)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    with suppress(OSError):
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    return True

@@ -9,6 +9,14 @@ and ``MSG: pkg/Type`` (the format rosbag2 writes and `mcap_ros2.decoder` parses)
 `McapRecorder` is the file side (thread-safe: DDS callbacks may run on several threads);
 `TopicRecorder` attaches it to a node. Episode boundaries are written as MCAP metadata records
 named ``episode`` so a reader can cut the run into episodes.
+
+Crash safety: MCAP writes messages in compressed chunks and its index (the summary) only at
+`close`. A recorder that dies (SIGKILL, power) leaves a file without summary whose last chunk may
+be cut. The recorder therefore ends the chunk in progress and hands it to the OS at least every
+``flush_interval_s`` of wall time (default 1 s, a background thread) or every
+``flush_every_messages`` messages, and after each metadata record, so a crash loses at most the
+last second. `read_messages` / `read_metadata` read such a file by streaming from the start (no
+seeking to a summary that is not there) and stop cleanly at the first incomplete record.
 """
 
 from __future__ import annotations
@@ -17,7 +25,8 @@ import os
 import re
 import threading
 import time
-from collections.abc import Mapping
+import warnings
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -124,9 +133,14 @@ def message_definition(type_name: str) -> str:
 class McapRecorder:
     """An MCAP file of serialized ROS 2 messages; `write` is thread-safe; `close` finishes the file."""
 
-    def __init__(self, path: str | os.PathLike[str], topics: Mapping[str, str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], topics: Mapping[str, str], flush_interval_s: float = 1.0,
+                 flush_every_messages: int = 2000) -> None:
         if not topics:
             raise ValueError("no topics to record")
+        if not (0.0 < flush_interval_s <= 60.0):
+            raise ValueError(f"flush_interval_s must be in (0, 60] s, got {flush_interval_s}")
+        if flush_every_messages < 1:
+            raise ValueError(f"flush_every_messages must be >= 1, got {flush_every_messages}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         schemas = {t: message_definition(t) for t in set(topics.values())}  # fail before creating the file
@@ -145,6 +159,35 @@ class McapRecorder:
         self.topics = dict(topics)
         self.counts = dict.fromkeys(topics, 0)
         self._closed = False
+        self.flush_interval_s = float(flush_interval_s)
+        self.flush_every_messages = int(flush_every_messages)
+        #: messages written to the file and handed to the OS (what survives a crash of this process).
+        self.flushed_count = 0
+        self._pending = 0
+        self._flush_now()
+        self._stop_flusher = threading.Event()
+        self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
+        self._flusher.start()
+
+    def _flush_now(self) -> None:
+        """End the chunk in progress and write it to the OS (caller holds the lock or owns the file)."""
+        self._writer.flush()
+        self.flushed_count += self._pending
+        self._pending = 0
+
+    def _flush_loop(self) -> None:
+        while not self._stop_flusher.wait(self.flush_interval_s):
+            with self._lock:
+                if self._closed:
+                    return
+                if self._pending:
+                    self._flush_now()
+
+    def flush(self) -> None:
+        """Write every message so far to the OS now (a later crash of this process keeps them)."""
+        with self._lock:
+            if not self._closed:
+                self._flush_now()
 
     def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Append one serialized (CDR) message of ``topic``; ignored after `close`."""
@@ -160,20 +203,29 @@ class McapRecorder:
                 data=bytes(data), sequence=self.counts[topic],
             )
             self.counts[topic] += 1
+            self._pending += 1
+            if self._pending >= self.flush_every_messages:
+                self._flush_now()
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """A metadata record (e.g. ``episode``: index, start/end ns, success)."""
         with self._lock:
             if not self._closed:
                 self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+                self._flush_now()  # an episode boundary is worth a chunk boundary
 
     def close(self) -> None:
+        self._stop_flusher.set()
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             self._writer.finish()
             self._file.close()
+            self.flushed_count += self._pending
+            self._pending = 0
+        if self._flusher is not threading.current_thread():
+            self._flusher.join(timeout=5.0)
 
     def __enter__(self) -> McapRecorder:
         return self
@@ -212,8 +264,82 @@ class TopicRecorder:
         self._subs.clear()
 
 
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+def is_complete(path: str | os.PathLike[str]) -> bool:
+    """Whether the file ends with MCAP's closing magic, i.e. its writer ran `close` (summary present)."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() < 2 * len(_MAGIC):
+            return False
+        f.seek(-len(_MAGIC), os.SEEK_END)
+        return f.read() == _MAGIC
+
+
+def _stream_records(path: str | os.PathLike[str]) -> Iterator[object]:
+    """Every record of an MCAP file from the start, chunks unpacked; stops at a truncated tail.
+
+    For a file whose writer died: a record whose length runs past the end of the file, or whose
+    bytes end early, is the cut; what precedes it is complete and is returned.
+    """
+    import struct
+
+    from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+    from mcap.stream_reader import StreamReader
+    from zstandard import ZstdError
+
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        records = StreamReader(f, record_size_limit=size).records
+        complete_up_to = 0  # file offset after the last record read whole
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except (EndOfFile, RecordLengthLimitExceeded, McapError, ValueError, struct.error, ZstdError) as exc:
+                # a record cut short reads fewer bytes than its fields or its zstd frame need
+                cut = f"; bytes {complete_up_to}..{size} are an incomplete record ({type(exc).__name__}), dropped" \
+                    if complete_up_to < size else ""
+                warnings.warn(f"{path}: recording was not closed (no summary: its recorder died?){cut}",
+                              stacklevel=3)
+                return
+            complete_up_to = f.tell()
+            yield record
+
+
 def read_messages(path: str | os.PathLike[str], topics: list[str] | None = None):
-    """Yield (topic, log_time_ns, decoded message) from an MCAP file written by `McapRecorder`."""
+    """Yield (topic, log_time_ns, decoded message) from an MCAP file written by `McapRecorder`.
+
+    A closed file is read through its index in log-time order; a file whose recorder died (no
+    summary) is streamed in file (arrival) order up to its last complete chunk.
+    """
+    if is_complete(path):
+        yield from _read_indexed_messages(path, topics)
+        return
+    from mcap.records import Channel, Message, Schema
+    from mcap_ros2.decoder import DecoderFactory
+
+    factory = DecoderFactory()
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    for record in _stream_records(path):
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Message):
+            channel = channels[record.channel_id]
+            if topics is not None and channel.topic not in topics:
+                continue
+            decode = factory.decoder_for(channel.message_encoding, schemas.get(channel.schema_id))
+            if decode is None:
+                raise ValueError(f"{path}: channel {channel.topic!r} is not CDR with a ros2msg schema")
+            yield channel.topic, record.log_time, decode(record.data)
+
+
+def _read_indexed_messages(path: str | os.PathLike[str], topics: list[str] | None):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -224,8 +350,12 @@ def read_messages(path: str | os.PathLike[str], topics: list[str] | None = None)
 
 
 def read_metadata(path: str | os.PathLike[str], name: str) -> list[dict[str, str]]:
-    """Every metadata record called ``name``, in file order."""
+    """Every metadata record called ``name``, in file order (also from a file whose recorder died)."""
     from mcap.reader import make_reader
+    from mcap.records import Metadata
+
+    if not is_complete(path):
+        return [dict(r.metadata) for r in _stream_records(path) if isinstance(r, Metadata) and r.name == name]
 
     with open(path, "rb") as f:
         reader = make_reader(f)

@@ -3,6 +3,8 @@
 Jazzy raises `rclpy.executors.ExternalShutdownException` from `spin` when the context is shut
 down by a signal handler (Ctrl-C / SIGINT, SIGTERM); a node's `main()` must treat that, and
 `KeyboardInterrupt`, as a clean stop: destroy the node, shut the context down once, exit 0.
+A node started by a supervisor with a watchdog pipe (`mof_ros.processes.watch_parent`) sends
+itself SIGTERM when the supervisor dies, and so takes the same clean stop.
 """
 
 from __future__ import annotations
@@ -23,26 +25,48 @@ def run_node(
 ) -> int:
     """Init rclpy, build the node, spin it until shutdown, and clean up.
 
-    Returns the process exit code: 0 on a signal-initiated stop, 1 when the node could not be
-    built (its constructor raised: a bad parameter, a missing checkpoint), with the reason logged.
+    Returns the process exit code: 0 on a signal-initiated stop (also one that comes while the node
+    is being built), 1 when the node could not be built (its constructor raised: a bad parameter,
+    a missing checkpoint), with the reason logged.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.impl.implementation_singleton import rclpy_implementation
 
-    rclpy.init(args=list(sys.argv if args is None else args))
+    from mof_ros.parameters import ParameterError, check_params_files
+    from mof_ros.processes import watch_parent
+
+    argv = list(sys.argv if args is None else args)
+    exe = argv[0].rsplit("/", 1)[-1] if argv else "node"
+    try:  # a missing or malformed --params-file: one line, not rcl's RCLError traceback
+        check_params_files(argv)
+        rclpy.init(args=argv)
+    except ParameterError as exc:
+        print(f"[{exe}] {exc}", file=sys.stderr, flush=True)
+        return 2
+    except rclpy_implementation.RCLError as exc:  # another argument rcl refuses
+        print(f"[{exe}] bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr, flush=True)
+        return 2
+    # started by a supervisor (`mof sim`): stop (SIGTERM, the clean stop below) when it dies
+    watch_parent()
     node = None
     code = 0
     try:
         node = make_node()
+        if not rclpy.ok():  # a signal came while the node was being built: stop before spinning
+            raise ExternalShutdownException()
         executor = executor_factory() if executor_factory is not None else SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
-    except Exception as exc:  # constructor or callback failure: report it, exit non-zero
-        name = node.get_name() if node is not None else "node"
-        print(f"[{name}] fatal: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
-        code = 1
+    except Exception as exc:
+        if rclpy.ok():  # constructor or callback failure: report it, exit non-zero
+            name = node.get_name() if node is not None else "node"
+            print(f"[{name}] fatal: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+            code = 1
+        else:  # a signal shut the context down while the node was being built: a stop, not a failure
+            code = 0
     finally:
         if node is not None:
             node.destroy_node()

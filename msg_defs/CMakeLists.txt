@@ -10,6 +10,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ActionChunk.msg"
   "msg/RouterWeights.msg"
   "msg/ControllerStatus.msg"
+  "msg/ObjectPoses.msg"
   DEPENDENCIES std_msgs geometry_msgs
 )
 

@@ -23,6 +23,10 @@ for _mof_lib in "$_mof_root/install/mof_msgs/lib" "$VIRTUAL_ENV/lib"; do
 done
 # DDS discovery must never leave loopback on these machines.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# Fast DDS profile that binds every listening socket to 127.0.0.1 and uses no multicast
+# (config/fastdds_localhost.xml; docs/loop.md, "Network and security"); a profile set already wins.
+export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$_mof_root/config/fastdds_localhost.xml}"
+export FASTDDS_DEFAULT_PROFILES_FILE="${FASTDDS_DEFAULT_PROFILES_FILE:-$FASTRTPS_DEFAULT_PROFILES_FILE}"
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-42}"
 # torch's OpenMP threads spin-wait by default; on a loaded 2-core machine that made a training
 # step 5-28x slower (measured): sleep instead.

@@ -188,21 +188,25 @@ class JointVelocityActuation:
         velocity = self.command.velocity
         if self._since_command > self.gains.command_timeout:
             velocity = np.zeros_like(velocity)  # stale command: hold still
-        v = np.clip(velocity, -self.v_max, self.v_max)
+        # np.minimum(np.maximum(·)) is np.clip without its dispatch overhead (this runs every
+        # physics step: it was a third of the step's cost).
+        v = np.minimum(np.maximum(velocity, -self.v_max), self.v_max)
         n_arm = len(self.arm_act)
         q = data.qpos[self.arm_qpos]
         ref = self.q_ref + h * v[:n_arm]
-        ref = np.clip(ref, q - self.gains.max_lead, q + self.gains.max_lead)
-        self.q_ref = np.clip(ref, self.arm_ctrl_lo, self.arm_ctrl_hi)
+        ref = np.minimum(np.maximum(ref, q - self.gains.max_lead), q + self.gains.max_lead)
+        self.q_ref = np.minimum(np.maximum(ref, self.arm_ctrl_lo), self.arm_ctrl_hi)
         data.ctrl[self.arm_act] = self.q_ref
         data.qfrc_applied[:] = 0.0
         data.qfrc_applied[self.arm_dof] = data.qfrc_bias[self.arm_dof] + self.arm_ff * v[:n_arm] * (self.q_ref == ref)
         dv = self.gains.wheel_acceleration * h
-        self.wheel_ref = self.wheel_ref + np.clip(v[n_arm:] - self.wheel_ref, -dv, dv)
+        self.wheel_ref = self.wheel_ref + np.minimum(np.maximum(v[n_arm:] - self.wheel_ref, -dv), dv)
         data.ctrl[self.wheel_act] = self.wheel_ref
         step = self.gains.gripper_speed * h
         for k, (act, qadr, dof, q_open) in enumerate(zip(self.grip_act, self.grip_qpos, self.grip_dof, self.grip_open)):
             goal = q_open * (1.0 - self.command.gripper[k])
-            self.grip_ref[k] += float(np.clip(goal - self.grip_ref[k], -step, step))
+            # Scalar clips as min/max: np.clip's dispatch costs more than the physics step here.
+            self.grip_ref[k] += min(max(float(goal - self.grip_ref[k]), -step), step)
             force = self.gains.gripper_kp * (self.grip_ref[k] - data.qpos[qadr]) - self.gains.gripper_kd * data.qvel[dof]
-            data.ctrl[act] = float(np.clip(force, -self.gains.gripper_force, self.gains.gripper_force))
+            limit = self.gains.gripper_force
+            data.ctrl[act] = min(max(float(force), -limit), limit)

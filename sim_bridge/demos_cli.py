@@ -1,17 +1,31 @@
-"""`mof demos`: generate scripted demonstrations in simulation and write an episode store.
+"""`mof demos`: scripted demonstrations executed by the whole-body controller, written to an
+episode store.
 
     mof demos --task lift_tray --episodes 30 --out data/lift_tray --low-dim --json
 
+Each demonstration runs the task's `ScriptedPolicy` through `sim_bridge.closed_loop.ClosedLoop`:
+the chunks go through the same scheduler, low-pass filter and whole-body IK as deployment
+(`WholeBodyController`, configured as `mof sim` configures controller_node), replanned from the
+live state every 1.6 s of sim time, with no inference latency; so what is recorded is what the
+controller executes, and the house has one IK. Recorded at each 0.2 s action step: the
+observation (EE poses, grippers, base pose, joints, ``objects/<name>`` in the base frame, images
+unless ``--low-dim``) and the action the controller was given for that step (odometry frame).
+
 Episode i runs with seed ``--seed + i`` (training seeds only; the held-out evaluation range of
-`sim_bridge.tasks.EVAL_SEEDS` is refused). Only successful demonstrations are stored unless
-``--keep-failures``; ``--json`` prints {"task", "episodes", "successes", "success_rate", "out"}
-(episodes = attempted, success_rate = successes / episodes) plus the stored count and timing.
+`sim_bridge.tasks.EVAL_SEEDS` is refused). An episode is stored only if the task succeeded and
+its peak wrist force over every 10 ms control cycle stayed at or under ``--max-wrist-force``
+(default 60 N): no demonstration may teach a collision (``--keep-failures`` also stores failed
+ones, never a refused one). ``--json`` prints {"task", "episodes", "successes", "success_rate",
+"out", "stored", "refused", "peak_wrist_force_n", "per_episode": [{seed, success,
+peak_wrist_force_n, stored, refused}], ...} (episodes = attempted, success_rate = successes /
+episodes).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -27,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--low-dim", action="store_true", help="no cameras: a low-dimensional store (fast)")
     parser.add_argument("--image-size", type=int, nargs=2, default=(84, 84), metavar=("H", "W"))
     parser.add_argument("--model", default=None, help="RB-Y1 MJCF file or MuJoCo Menagerie root")
+    parser.add_argument("--max-wrist-force", type=float, default=60.0,
+                        help="refuse an episode whose wrist force ever exceeds this (N, default 60)")  # fmt: skip
     parser.add_argument("--keep-failures", action="store_true", help="also store failed demonstrations")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing store at --out")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
@@ -37,13 +53,18 @@ def run(args: argparse.Namespace) -> int:
 
     from mof_core.action_space import ActionLayout
     from mof_core.data.store import EpisodeStore
+    from sim_bridge.closed_loop import ClosedLoop, ClosedLoopConfig
     from sim_bridge.model import CAMERA_NAMES, SimModelConfig
-    from sim_bridge.scripted import ACTION_DT, ScriptedDemo
+    from sim_bridge.scripted import ACTION_DT
+    from sim_bridge.scripted_policy import ScriptedPolicy
     from sim_bridge.sim_env import SimEnv
     from sim_bridge.tasks import EVAL_SEEDS, is_eval_seed
 
     if args.episodes < 1:
         print("mof demos: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    if not (math.isfinite(args.max_wrist_force) and args.max_wrist_force > 0):
+        print(f"mof demos: --max-wrist-force must be > 0 N, got {args.max_wrist_force}", file=sys.stderr)
         return 2
     seeds = [args.seed + i for i in range(args.episodes)]
     if args.seed < 0 or any(is_eval_seed(s) for s in seeds):
@@ -56,29 +77,47 @@ def run(args: argparse.Namespace) -> int:
     cameras = () if args.low_dim else CAMERA_NAMES
     config = SimModelConfig(model_path=args.model, cameras=cameras, image_size=tuple(args.image_size))
     out = Path(args.out)
+    env = SimEnv(args.task, config)
     try:
         store = EpisodeStore.create(
             out, layout=ActionLayout.bimanual(), cameras=cameras, image_size=tuple(args.image_size),
             action_dt=ACTION_DT, robot_model="rby1a", task=args.task, overwrite=args.overwrite,
+            objects=env.task.objects,
         )  # fmt: skip
     except FileExistsError as exc:
         print(f"mof demos: {exc}", file=sys.stderr)
+        env.close()
         return 2
-    env = SimEnv(args.task, config)
-    demo = ScriptedDemo(env)
-    successes = 0
-    stored = 0
+    loop_config = ClosedLoopConfig(action_dt=ACTION_DT, zero_latency=True, stop_on_success=False,
+                                   stop_when_finished=True, record=True)  # fmt: skip
+    loop = ClosedLoop(args.task, ScriptedPolicy(args.task, action_dt=ACTION_DT), loop_config, env=env)
+    keys = store.keys
+    successes = stored = 0
+    per_episode: list[dict[str, object]] = []
     start = time.monotonic()
     bar = tqdm(seeds, desc=f"demos {args.task}", unit="ep", file=sys.stderr)
     for seed in bar:
-        record = demo.run(seed, record=True, images=not args.low_dim)
-        successes += int(record.success)
-        if record.success or args.keep_failures:
-            store.add_episode(record.arrays(), seed=seed, success=record.success)
+        result = loop.run_episode(seed)
+        successes += int(result.success)
+        refused = ""
+        if result.peak_wrist_force_n > args.max_wrist_force:
+            refused = f"peak wrist force {result.peak_wrist_force_n:.1f} N > {args.max_wrist_force:g} N"
+        elif result.guard_latched:
+            refused = f"guard latched: {result.guard_reason}"
+        elif not result.success and not args.keep_failures:
+            refused = "task failed"
+        if not refused:
+            arrays = result.arrays()
+            store.add_episode({k: arrays[k] for k in keys}, seed=seed, success=result.success)
             stored += 1
-        bar.set_postfix(success=f"{successes}/{bar.n + 1}")
+        per_episode.append({"seed": seed, "success": result.success,
+                            "peak_wrist_force_n": round(result.peak_wrist_force_n, 2),
+                            "base_travel_m": round(result.base_travel_m, 4), "stored": not refused,
+                            "refused": refused})  # fmt: skip
+        bar.set_postfix(success=f"{successes}/{len(per_episode)}", stored=stored)
     env.close()
     elapsed = time.monotonic() - start
+    stored_peaks = [float(e["peak_wrist_force_n"]) for e in per_episode if e["stored"]]  # type: ignore[arg-type]
     summary = {
         "task": args.task,
         "episodes": args.episodes,
@@ -86,10 +125,19 @@ def run(args: argparse.Namespace) -> int:
         "success_rate": successes / args.episodes,
         "out": str(out),
         "stored": stored,
+        "refused": sum(1 for e in per_episode if e["refused"]),
+        "max_wrist_force_n": args.max_wrist_force,
+        "peak_wrist_force_n": max(float(e["peak_wrist_force_n"]) for e in per_episode),  # type: ignore[arg-type]
+        "stored_peak_wrist_force_n": max(stored_peaks) if stored_peaks else None,
+        "per_episode": per_episode,
         "seconds": round(elapsed, 2),
     }
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{args.task}: {successes}/{args.episodes} scripted successes, {stored} episodes stored in {out} ({elapsed:.1f} s)")
+        print(f"{args.task}: {successes}/{args.episodes} scripted successes, {stored} episodes stored in {out}, "
+              f"{summary['refused']} refused ({elapsed:.1f} s)")  # fmt: skip
+        for e in per_episode:
+            if e["refused"]:
+                print(f"  seed {e['seed']}: {e['refused']}")
     return 0

@@ -20,41 +20,12 @@ from collections.abc import Mapping, Sequence
 import mujoco
 import numpy as np
 
-
-def rotation_log(rot: np.ndarray) -> np.ndarray:
-    """Axis-angle vector ω with exp([ω]×) = rot (|ω| ≤ π)."""
-    cos = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
-    angle = float(np.arccos(cos))
-    axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    if angle < 1e-8:
-        return 0.5 * axis
-    if np.pi - angle < 1e-4:
-        # Near π the antisymmetric part vanishes: take the axis from the symmetric part.
-        sym = (rot + np.eye(3)) / 2.0
-        k = int(np.argmax(np.diag(sym)))
-        v = sym[:, k] / np.sqrt(max(sym[k, k], 1e-12))
-        v = v / np.linalg.norm(v)
-        # The symmetric part fixes the axis up to sign; what is left of the antisymmetric part
-        # (2 sin θ · axis) picks the sign, so angles just below π stay continuous.
-        if float(v @ axis) < 0.0:
-            v = -v
-        return angle * v
-    return angle / (2.0 * np.sin(angle)) * axis
-
-
-def rotation_exp(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: exp([ω]×) = I + sin θ/θ [ω]× + (1 - cos θ)/θ² [ω]×², θ = |ω|."""
-    w = np.asarray(w, dtype=float)
-    theta = float(np.linalg.norm(w))
-    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-9:
-        return np.eye(3) + k
-    return np.eye(3) + np.sin(theta) / theta * k + (1.0 - np.cos(theta)) / theta**2 * (k @ k)
+from mof_core.rotation import matrix_to_axis_angle  # log: SO(3) → rotation vector, |ω| ≤ π
 
 
 def pose_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
     """6-vector [Δp ; log(R* Rᵀ)] in the world frame between two 4x4 poses."""
-    return np.concatenate([target[:3, 3] - current[:3, 3], rotation_log(target[:3, :3] @ current[:3, :3].T)])
+    return np.concatenate([target[:3, 3] - current[:3, 3], matrix_to_axis_angle(target[:3, :3] @ current[:3, :3].T)])
 
 
 def site_pose(data: mujoco.MjData, site_id: int) -> np.ndarray:

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from mof_core import robot_model as rm
+from mof_core.rotation import matrix_to_quaternion
 
 CAMERA_NAMES: tuple[str, ...] = ("head", "left_wrist", "right_wrist")
 #: Bodies the loader attaches sites, cameras and fixes to (the RB-Y1 SDK's names).
@@ -43,13 +44,6 @@ REQUIRED_BODIES: tuple[str, ...] = (
 TYRE = 0.0
 
 
-def rotation_to_quat(rot: np.ndarray) -> np.ndarray:
-    """Rotation matrix → unit quaternion (w, x, y, z), MuJoCo's order."""
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.asarray(rot, dtype=float).reshape(9))
-    return quat
-
-
 def camera_quat(forward: ArrayLike, up: ArrayLike) -> np.ndarray:
     """Orientation of a MuJoCo camera (looks along its -z, image up is its +y) in its body."""
     f = np.asarray(forward, dtype=float)
@@ -58,7 +52,7 @@ def camera_quat(forward: ArrayLike, up: ArrayLike) -> np.ndarray:
     u = u - f * (u @ f)
     u = u / np.linalg.norm(u)
     x = np.cross(u, -f)
-    return rotation_to_quat(np.column_stack([x, u, -f]))
+    return matrix_to_quaternion(np.column_stack([x, u, -f]))  # (w, x, y, z), MuJoCo's order
 
 
 @dataclass(frozen=True)
@@ -124,7 +118,7 @@ def _add_ee_sites_and_sensors(spec: mujoco.MjSpec) -> None:
         body.add_site(
             name=ee.name,
             pos=ee.offset[:3, 3].tolist(),
-            quat=rotation_to_quat(ee.offset[:3, :3]),
+            quat=matrix_to_quaternion(np.asarray(ee.offset[:3, :3], dtype=float)),
             size=[0.008, 0.008, 0.008],
             rgba=[1, 0.2, 0.2, 0.0],
             group=5,

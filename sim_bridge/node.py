@@ -5,7 +5,10 @@ Publishes (stamps are simulation time; /clock is the simulation clock):
   the base), /odom (nav_msgs/Odometry, odom → base, twist in base), /left_ee/wrench and
   /right_ee/wrench (geometry_msgs/WrenchStamped, external wrench in the EE frame) at
   ``state_rate``; /camera/{head,left_wrist,right_wrist}/image_raw (sensor_msgs/Image rgb8) at
-  ``camera_rate`` of simulation time (rendering only then).
+  ``camera_rate`` of simulation time (rendering only then); /mof/object_poses
+  (mof_msgs/ObjectPoses, the task's objects, `Task.objects`, in the base frame at the stamp:
+  frame_id "base", the frame of the episode store's objects/<name>) at ``state_rate``, with
+  the same stamp as /odom (on a real robot a pose estimator or motion capture publishes it).
 Subscribes: /wbc/joint_command (sensor_msgs/JointState, docs/interfaces.md); a command that is
   not finite or has the wrong joints is refused and logged, never applied.
 Services (std_srvs/Trigger):
@@ -16,7 +19,9 @@ Services (std_srvs/Trigger):
 
 The node paces physics against the wall clock: each timer tick advances simulation time to
 ``real_time_factor`` × elapsed wall time (at most ``max_catch_up`` s per tick, so an overloaded
-CPU slows the simulation instead of stalling it) and logs the achieved real-time factor.
+CPU slows the simulation instead of stalling it) and logs the achieved real-time factor. Its
+timer runs on the steady clock, so it steps with ``use_sim_time`` true or false (it is the
+source of /clock; its stamps are the simulation's time either way).
 """
 
 from __future__ import annotations
@@ -25,21 +30,31 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from mof_core import robot_model as rm
+from mof_core.rotation import matrix_to_quaternion
 from sim_bridge.actuation import JointCommand
 from sim_bridge.model import CAMERA_NAMES, SimModelConfig
 from sim_bridge.sim_env import SimEnv
 from sim_bridge.tasks import EVAL_SEEDS
 
+#: the task objects' poses (mof_msgs/ObjectPoses, base frame), what policy_node subscribes to.
+OBJECT_POSES_TOPIC = "/mof/object_poses"
 
-def _quat_xyzw(rot: np.ndarray) -> tuple[float, float, float, float]:
-    from scipy.spatial.transform import Rotation
 
-    x, y, z, w = Rotation.from_matrix(rot).as_quat()
-    return float(x), float(y), float(z), float(w)
+def stamp_parts(t: float) -> tuple[int, int]:
+    """(sec, nanosec) of ``t`` seconds, rounded to the nearest ns.
+
+    The whole time is rounded first: ``int(t)`` and then the rounded fraction would, for a ``t``
+    a hair below a whole second (the sum of 2 ms float steps), give nanosec 10⁹ → 0 with the old
+    second, and the stamps (and /clock) would jump back 1 s now and then.
+    """
+    sec, nanosec = divmod(round(t * 1e9), 1_000_000_000)
+    return int(sec), int(nanosec)
 
 
 class SimBridgeNode(Node):
@@ -52,19 +67,26 @@ class SimBridgeNode(Node):
         from std_srvs.srv import Trigger
 
         self._msg = {"Clock": Clock, "JointState": JointState, "Odometry": Odometry, "Wrench": WrenchStamped, "Image": Image}
-        p = self.declare_parameter
-        task = str(p("task", "lift_tray").value)
-        self.seed_param = "seed"
-        p(self.seed_param, -1)
-        model_path = str(p("model_path", "").value) or None
-        low_dim = bool(p("low_dim", False).value)
-        cameras = tuple(p("cameras", list(CAMERA_NAMES)).value) if not low_dim else ()
-        image_size = (int(p("image_height", 84).value), int(p("image_width", 84).value))
-        self.state_rate = float(p("state_rate", 100.0).value)
-        self.camera_rate = float(p("camera_rate", 10.0).value)
-        self.rtf_target = float(p("real_time_factor", 1.0).value)
-        self.max_catch_up = float(p("max_catch_up", 0.05).value)
-        self.report_period = float(p("report_period", 5.0).value)
+        from mof_ros.parameters import declare_parameters, node_specs
+
+        defaults = {
+            "task": "lift_tray", "seed": -1, "model_path": "", "low_dim": False, "cameras": list(CAMERA_NAMES),
+            "image_height": 84, "image_width": 84, "state_rate": 100.0, "camera_rate": 10.0,
+            "real_time_factor": 1.0, "max_catch_up": 0.05, "report_period": 5.0,
+        }
+        # descriptors (description, range, read-only but the seed), checked parameter files
+        p = declare_parameters(self, node_specs("sim_bridge_node", defaults, "sim_bridge.yaml"))
+        task = str(p["task"])
+        self.seed_param = "seed"  # read at every reset: the one parameter that may change
+        model_path = str(p["model_path"]) or None
+        low_dim = bool(p["low_dim"])
+        cameras = tuple(p["cameras"]) if not low_dim else ()
+        image_size = (int(p["image_height"]), int(p["image_width"]))
+        self.state_rate = float(p["state_rate"])
+        self.camera_rate = float(p["camera_rate"])
+        self.rtf_target = float(p["real_time_factor"])
+        self.max_catch_up = float(p["max_catch_up"])
+        self.report_period = float(p["report_period"])
         for name, value, lo, hi in (
             ("state_rate", self.state_rate, 1.0, 1000.0),
             ("camera_rate", self.camera_rate, 0.1, 100.0),
@@ -83,6 +105,9 @@ class SimBridgeNode(Node):
         self.pub_odom = self.create_publisher(Odometry, "/odom", qos)
         self.pub_wrench = {s: self.create_publisher(WrenchStamped, f"/{s}_ee/wrench", qos) for s in ("left", "right")}
         self.pub_image = {c: self.create_publisher(Image, f"/camera/{c}/image_raw", qos) for c in cameras}
+        from mof_msgs.msg import ObjectPoses
+
+        self.pub_objects = self.create_publisher(ObjectPoses, OBJECT_POSES_TOPIC, qos)
         self.create_subscription(JointState, "/wbc/joint_command", self._on_command, qos)
         self.create_service(Trigger, "/sim/reset_episode", self._on_reset)
         self.create_service(Trigger, "/sim/task_success", self._on_success)
@@ -93,7 +118,10 @@ class SimBridgeNode(Node):
         self._report_wall = self._wall0
         self._report_sim = self._sim0
         self._next_camera = self.env.time
-        self.create_timer(1.0 / self.state_rate, self._tick)
+        # The simulator is the source of /clock: it steps on the steady clock whatever
+        # use_sim_time says (a launch file commonly sets it on every node; a timer on the ROS
+        # clock would then wait for the /clock only this node publishes, and never fire).
+        self.create_timer(1.0 / self.state_rate, self._tick, clock=RosClock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f"task {task}, seed {self.env.seed}, cameras {list(cameras)} at {self.camera_rate} Hz, state at {self.state_rate} Hz"
         )
@@ -112,6 +140,7 @@ class SimBridgeNode(Node):
         self._wall0 = time.monotonic()
         self._sim0 = self.env.time
         self._next_camera = self.env.time
+        self._report_wall, self._report_sim = self._wall0, self._sim0  # the rate report restarts too
 
     def _on_reset(self, request, response):
         try:
@@ -178,9 +207,8 @@ class SimBridgeNode(Node):
     def _stamp(self):
         from builtin_interfaces.msg import Time
 
-        t = self.env.time
-        sec = int(t)
-        return Time(sec=sec, nanosec=round((t - sec) * 1e9) % 1_000_000_000)
+        sec, nanosec = stamp_parts(self.env.time)
+        return Time(sec=sec, nanosec=nanosec)
 
     def _publish_state(self) -> None:
         stamp = self._stamp()
@@ -203,7 +231,7 @@ class SimBridgeNode(Node):
         pos = odom.pose.pose.position
         pos.x, pos.y, pos.z = (float(v) for v in base[:3, 3])
         ori = odom.pose.pose.orientation
-        ori.x, ori.y, ori.z, ori.w = _quat_xyzw(base[:3, :3])
+        ori.x, ori.y, ori.z, ori.w = (float(c) for c in matrix_to_quaternion(base[:3, :3], scalar_first=False))
         lin, ang = odom.twist.twist.linear, odom.twist.twist.angular
         lin.x, lin.y, lin.z = (float(v) for v in twist[:3])
         ang.x, ang.y, ang.z = (float(v) for v in twist[3:])
@@ -216,6 +244,16 @@ class SimBridgeNode(Node):
             w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(v) for v in force)
             w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(v) for v in torque)
             self.pub_wrench[side].publish(w)
+        self._publish_objects()
+
+    def _publish_objects(self) -> None:
+        from mof_ros import messages
+
+        objects = self.env.object_poses_base()  # ᵇT_obj = (ᵒT_b)⁻¹ ᵒT_obj, the stamp's base frame
+        if not objects:
+            return
+        stamp_ns = messages.stamp_to_ns(self._stamp())  # the stamp of /odom and /joint_states
+        self.pub_objects.publish(messages.object_poses_to_msg(list(objects), np.stack(list(objects.values())), stamp_ns, "base"))
 
     def _publish_images(self) -> None:
         stamp = self._stamp()

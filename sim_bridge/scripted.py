@@ -1,92 +1,62 @@
-"""Scripted demonstrations in the spirit of DexMimicGen.
+"""Scripted demonstrations in the spirit of DexMimicGen, executed open loop by their own tracker.
 
-A task's plan is a list of phases; a phase is resolved when it starts, from the objects' poses
-at that moment (waypoints are given in object frames and mapped to the world then), into
-waypoints: per arm an EE target (world 4x4, or None to hold the current target in the base
-frame), gripper commands, a duration, and optionally a forward drive of the base.
+A task's plan (`Task.phases`, the language in `sim_bridge.tasks.plan`) is unrolled on the action
+grid (dt = 0.2 s) by the same `sim_bridge.scripted_policy.ScriptCursor` that `ScriptedPolicy`
+serves to the controller, with the SimEnv as its `WorldView`: each phase is resolved from the
+objects' poses on the step it starts. At action step k the observation is recorded at t_k and
+the action is the EE target for t_k (absolute, odometry frame, `ActionLayout.bimanual()`) — the
+controller's convention: action i of a chunk stamped t is the target for t + i·dt. Between t_k
+and t_{k+1} a tracker at ``control_hz`` interpolates from target k to target k+1
+(`mof_core.control.interpolation.interpolate_pose`, what the 100 Hz controller does) and turns
+it into arm joint velocities with damped least squares (`sim_bridge.ik`) and wheel velocities
+from the planned base motion (feed-forward dx_plan/dt plus 2 s⁻¹ feedback on the base-frame
+x error to the planned base pose).
 
-Execution at the action rate (dt = 0.2 s): within a waypoint the EE targets follow a minimum-jerk
-profile s(τ) = 10τ³ - 15τ⁴ + 6τ⁵ from the previous target (position linearly in s, rotation by
-R(s) = R₀ exp(s log(R₀ᵀ R₁))). At action step k the observation is recorded at t_k and the action
-is the EE target for t_k (absolute, odometry frame, canonical 20-D layout) — the controller's
-convention: action i of a chunk stamped t is the target for t + i·dt. Between t_k and t_{k+1} a
-tracker at ``control_hz`` interpolates linearly from action k to action k+1 — what the 100 Hz
-controller does — and turns it into arm joint velocities
-with damped least squares (`sim_bridge.ik`) and wheel velocities from the base's planned
-forward motion (x_plan(s) = D·s, v = D·ṡ, plus feedback on the odometry error).
+The peak wrist force over every tracker tick (‖f‖ of either hand's wrench, `HandWrench`) is part
+of the record: a demonstration must not teach a collision.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import cast
 
 import numpy as np
+import pinocchio as pin
 
 from mof_core import robot_model as rm
+from mof_core.action_space import ActionLayout
+from mof_core.control.base_drive import DifferentialDrive
+from mof_core.control.interpolation import interpolate_pose
 from sim_bridge.actuation import JointCommand
-from sim_bridge.ik import DampedLeastSquaresIK, rotation_exp, rotation_log
+from sim_bridge.ik import DampedLeastSquaresIK
+from sim_bridge.scripted_policy import PlannedTarget, ScriptCursor, encode_action
 from sim_bridge.sim_env import SimEnv, invert_pose
+from sim_bridge.tasks.plan import ACTION_DT, Phase, Waypoint, hold_phase, min_jerk, planar_offset
 
-ACTION_DT = 0.2
 ACTION_DIM = 20
+_DRIVE = DifferentialDrive.rby1()
 
+__all__ = [
+    "ACTION_DIM",
+    "ACTION_DT",
+    "EpisodeRecord",
+    "Phase",
+    "ScriptedDemo",
+    "Waypoint",
+    "hold_phase",
+    "interpolate_pose",
+    "make_action",
+    "min_jerk",
+    "planar_offset",
+]
 
-@dataclass(frozen=True)
-class Waypoint:
-    """One keyframe: where each tool centre should be after ``duration`` seconds."""
-
-    duration: float
-    left: np.ndarray | None = None
-    right: np.ndarray | None = None
-    gripper: tuple[float, float] | None = None
-    base_forward: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.duration) and self.duration >= ACTION_DT - 1e-9):
-            raise ValueError(f"Waypoint.duration must be >= {ACTION_DT} s, got {self.duration}")
-        for name in ("left", "right"):
-            t = getattr(self, name)
-            if t is not None and (np.shape(t) != (4, 4) or not np.all(np.isfinite(t))):
-                raise ValueError(f"Waypoint.{name} must be a finite 4x4 pose")
-
-
-Phase = Callable[[SimEnv], list[Waypoint]]
-
-
-def min_jerk(tau: float) -> float:
-    tau = float(np.clip(tau, 0.0, 1.0))
-    return 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-
-
-def min_jerk_rate(tau: float) -> float:
-    """ds/dτ of min_jerk."""
-    tau = float(np.clip(tau, 0.0, 1.0))
-    return 30 * tau**2 - 60 * tau**3 + 30 * tau**4
-
-
-def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
-    """Geodesic interpolation on SE(3) split as R³ × SO(3): p = (1-s)a + s b, R = R_a exp(s log(R_aᵀR_b))."""
-    out = np.eye(4)
-    out[:3, 3] = (1 - s) * a[:3, 3] + s * b[:3, 3]
-    rel = rotation_log(a[:3, :3].T @ b[:3, :3])
-    out[:3, :3] = a[:3, :3] @ rotation_exp(s * rel)
-    return out
-
-
-def pose_to_action_channels(t: np.ndarray) -> np.ndarray:
-    """[p, c¹, c²] (9,) of a 4x4 pose: the column-6D layout."""
-    return np.concatenate([t[:3, 3], t[:3, 0], t[:3, 1]])
+#: Observation keys a demonstration records (plus every ``objects/`` and ``images/`` key).
+RECORDED_KEYS = ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos")
 
 
 def make_action(left: np.ndarray, right: np.ndarray, gripper: tuple[float, float]) -> np.ndarray:
-    """The 20-D canonical action: left p,c¹,c²; right p,c¹,c²; left g; right g."""
-    return np.concatenate([pose_to_action_channels(left), pose_to_action_channels(right), np.asarray(gripper, float)])
-
-
-def planar_offset(forward: float) -> np.ndarray:
-    return np.array([[1, 0, 0, forward], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+    """The canonical 20-D action (`ActionLayout.bimanual()`) of two tool-centre targets."""
+    return encode_action(ActionLayout.bimanual(), left, right, gripper)
 
 
 @dataclass
@@ -96,6 +66,8 @@ class EpisodeRecord:
     seed: int
     success: bool
     steps: dict[str, list[np.ndarray]]
+    #: Largest ‖f‖ (N) of either wrist's force over every tracker tick of the episode.
+    peak_wrist_force: float = 0.0
 
     def arrays(self) -> dict[str, np.ndarray]:
         out: dict[str, np.ndarray] = {}
@@ -131,89 +103,58 @@ class ScriptedDemo:
     def _command(self, arm_velocity: np.ndarray, forward_velocity: float, gripper: tuple[float, float]) -> JointCommand:
         v = np.zeros(len(rm.ACTUATED_JOINTS) + len(rm.WHEEL_JOINTS))
         v[self._vel_index] = arm_velocity
-        v[self._wheel_index] = rm.wheel_velocities(forward_velocity, 0.0)
+        v[self._wheel_index] = _DRIVE.wheel_velocities(forward_velocity, 0.0)
         return JointCommand(v, np.asarray(gripper, dtype=float))
 
     def run(self, seed: int, record: bool = True, images: bool = True) -> EpisodeRecord:
         env = self.env
         env.reset(seed)
-        task = env.task
-        gripper = cast("tuple[float, float]", tuple(float(g) for g in task.initial_gripper))
-        targets = {"left": env.ee_pose_world("left"), "right": env.ee_pose_world("right")}
+        cursor = ScriptCursor(env.task)
+        cursor.start(env)
         steps: dict[str, list[np.ndarray]] = {}
-        base_start_world = env.base_pose()
         ticks = round(ACTION_DT * self.control_hz)
         tick_dt = ACTION_DT / ticks
-        for phase in task.phases(env):
-            for wp in phase(env):
-                n = max(1, round(wp.duration / ACTION_DT))
-                start = dict(targets)
-                base_at_start = env.base_pose()
-                in_base = {side: invert_pose(base_at_start) @ start[side] for side in ("left", "right")}
-                goal = {"left": wp.left, "right": wp.right}
-                grip = gripper if wp.gripper is None else cast("tuple[float, float]", tuple(float(g) for g in wp.gripper))
-                base_start_world = base_at_start
-                for k in range(1, n + 1):
-                    s = min_jerk(k / n)
-                    base_plan = base_start_world @ planar_offset(wp.base_forward * s)
-                    new_targets = {}
-                    for side in ("left", "right"):
-                        side_goal = goal[side]
-                        if side_goal is None:
-                            new_targets[side] = base_plan @ in_base[side]
-                        else:
-                            new_targets[side] = interpolate_pose(start[side], side_goal, s)
-                    if record:
-                        obs = env.observation(images=images)
-                        for key in ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos"):
-                            steps.setdefault(key, []).append(obs[key])
-                        for key, value in obs.items():
-                            if key.startswith("images/"):
-                                steps.setdefault(key, []).append(value)
-                        # The action of step k is the target for t_k; the tracker moves on
-                        # from it to the next one (new_targets, the action of step k+1).
-                        steps.setdefault("action", []).append(make_action(targets["left"], targets["right"], grip))
-                    self._track(targets, new_targets, grip, ticks, tick_dt, wp, k, n, base_start_world)
-                    targets = new_targets
-                gripper = grip
-        success = env.success()
-        return EpisodeRecord(seed=int(seed), success=bool(success), steps=steps)
+        peak = self._peak_force()
+        k = 0
+        while True:
+            now, nxt = cursor.targets(env, k, 2)
+            if cursor.finished(k):
+                break
+            if record:
+                obs = env.observation(images=images)
+                for key, value in obs.items():
+                    if key in RECORDED_KEYS or key.startswith(("objects/", "images/")):
+                        steps.setdefault(key, []).append(value)
+                # The action of step k is the target for t_k; the tracker moves on from it to
+                # the next one (the action of step k+1) under the gripper commands of step k.
+                steps.setdefault("action", []).append(make_action(now.left, now.right, now.gripper))
+            peak = max(peak, self._track(now, nxt, ticks, tick_dt))
+            k += 1
+        return EpisodeRecord(seed=int(seed), success=env.success(), steps=steps, peak_wrist_force=peak)
 
-    def _track(
-        self,
-        prev: dict[str, np.ndarray],
-        new: dict[str, np.ndarray],
-        grip: tuple[float, float],
-        ticks: int,
-        tick_dt: float,
-        wp: Waypoint,
-        k: int,
-        n: int,
-        base_start_world: np.ndarray,
-    ) -> None:
+    def _peak_force(self) -> float:
+        return max(float(np.linalg.norm(self.env.wrench.compute(self.env.data, s)[0])) for s in ("left", "right"))
+
+    def _track(self, prev: PlannedTarget, new: PlannedTarget, ticks: int, tick_dt: float) -> float:
+        """Track from ``prev`` to ``new`` over one action period; returns the peak wrist force."""
         env = self.env
-        segment = n * ACTION_DT  # the waypoint's duration, rounded to whole action steps
         ff = {}
         for side in ("left", "right"):
-            dp = (new[side][:3, 3] - prev[side][:3, 3]) / ACTION_DT
-            dr = rotation_log(new[side][:3, :3] @ prev[side][:3, :3].T) / ACTION_DT
+            start, end = prev.pose(side), new.pose(side)
+            dp = (end[:3, 3] - start[:3, 3]) / ACTION_DT
+            dr = pin.log3(end[:3, :3] @ start[:3, :3].T) / ACTION_DT
             ff[f"{side}_ee"] = np.concatenate([dp, dr])
+        base_step = (invert_pose(prev.base) @ new.base)[0, 3]
+        peak = 0.0
         for i in range(1, ticks + 1):
             a = i / ticks
-            tgt = {f"{side}_ee": interpolate_pose(prev[side], new[side], a) for side in ("left", "right")}
+            tgt = {f"{side}_ee": interpolate_pose(prev.pose(side), new.pose(side), a) for side in ("left", "right")}
             qd = self.ik.velocity(env.data, tgt, ff, other_dofs=self.base_dofs)
             forward = 0.0
-            if wp.base_forward != 0.0:
-                tau = ((k - 1) + a) / n
-                v_plan = wp.base_forward * min_jerk_rate(tau) / segment
-                x_plan = wp.base_forward * min_jerk(tau)
-                progress = (invert_pose(base_start_world) @ env.base_pose())[0, 3]
-                forward = v_plan + 2.0 * (x_plan - progress)
-            env.step(self._command(qd, forward, grip), duration=tick_dt)
-
-
-def hold_phase(duration: float, gripper: tuple[float, float] | None = None) -> Phase:
-    def phase(env: SimEnv) -> list[Waypoint]:
-        return [Waypoint(duration, None, None, gripper)]
-
-    return phase
+            if base_step != 0.0:
+                planned = prev.base @ planar_offset(a * base_step)
+                error = (invert_pose(env.base_pose()) @ planned)[0, 3]
+                forward = base_step / ACTION_DT + 2.0 * error
+            env.step(self._command(qd, forward, prev.gripper), duration=tick_dt)
+            peak = max(peak, self._peak_force())
+        return peak

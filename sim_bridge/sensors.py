@@ -38,23 +38,28 @@ class HandWrench:
         self.hands = {side: subtree_bodies(model, ee.parent_body) for side, ee in rm.EE_FRAMES.items()}
         self.sites = {side: model.site(ee.name).id for side, ee in rm.EE_FRAMES.items()}
         self._f6 = np.zeros(6)
+        # Per body: whether it belongs to each hand (selects the hand's contacts without a Python
+        # loop over every contact of the scene; the robot's wheels and the objects on the table
+        # make most of them).
+        self._in_hand = {side: np.isin(np.arange(model.nbody), sorted(bodies)) for side, bodies in self.hands.items()}
 
     def compute(self, data: mujoco.MjData, side: str) -> tuple[np.ndarray, np.ndarray]:
         """(force (3,) N, torque (3,) N·m about the tool centre), both in the EE frame."""
-        hand = self.hands[side]
         site = self.sites[side]
         p_ee = data.site_xpos[site]
         rot = data.site_xmat[site].reshape(3, 3)
         force = np.zeros(3)
         torque = np.zeros(3)
+        if data.ncon == 0:
+            return force, torque
         geom_body = self.model.geom_bodyid
-        for i in range(data.ncon):
+        in_hand = self._in_hand[side]
+        first = in_hand[geom_body[data.contact.geom1]]
+        second = in_hand[geom_body[data.contact.geom2]]
+        for k in np.flatnonzero(first != second):  # contacts between the hand and anything else
+            i = int(k)
+            in1 = bool(first[i])
             contact = data.contact[i]
-            b1 = int(geom_body[contact.geom1])
-            b2 = int(geom_body[contact.geom2])
-            in1, in2 = b1 in hand, b2 in hand
-            if in1 == in2:
-                continue
             mujoco.mj_contactForce(self.model, data, i, self._f6)
             frame = contact.frame.reshape(3, 3)
             # The contact force acts on geom2 along +frame (normal from geom1 to geom2).

@@ -13,7 +13,11 @@ Observation keys (those of the episode store): ``ee_left``, ``ee_right`` (4, 4),
 measured closure (left, right) in [0, 1], ``base_pose`` (4, 4), ``joint_pos`` (22,) in
 ACTUATED_JOINTS order, ``images/<camera>`` (H, W, 3) uint8 when rendering; plus ``time``, the
 two wrenches ``wrench_left`` / ``wrench_right`` (6,) [f; τ] in the EE frames, and ``base_twist``
-(6,) [v; ω] in the base frame.
+(6,) [v; ω] in the base frame; and ``objects/<name>`` (4, 4) for each of the task's objects
+(`Task.objects`), in the base frame of that step: T_base_obj = T_odom_base⁻¹ · T_odom_obj.
+
+SimEnv is a `sim_bridge.tasks.plan.WorldView` (base, tool centres and objects in the odometry
+frame), which is what a task's scripted phases read.
 """
 
 from __future__ import annotations
@@ -26,25 +30,10 @@ from sim_bridge.actuation import ActuationGains, JointCommand, JointVelocityActu
 from sim_bridge.ik import site_pose
 from sim_bridge.model import SimModelConfig, compile_spec, load_robot_spec
 from sim_bridge.sensors import HandWrench
-from sim_bridge.tasks.base import Task, set_finger_opening
+from sim_bridge.tasks import make_task
+from sim_bridge.tasks.base import Task, body_pose, invert_pose, set_finger_opening
 
-
-def make_task(task: str | Task) -> Task:
-    """A task instance by name (`sim_bridge.tasks.TASKS`) or the instance itself."""
-    if isinstance(task, Task):
-        return task
-    from sim_bridge.tasks import TASKS
-
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
-    return TASKS[task]()
-
-
-def invert_pose(t: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = t[:3, :3].T
-    out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
-    return out
+__all__ = ["SimEnv", "invert_pose", "make_task"]
 
 
 class SimEnv:
@@ -149,6 +138,17 @@ class SimEnv:
     def ee_pose_base(self, side: str) -> np.ndarray:
         return invert_pose(self.base_pose()) @ self.ee_pose_world(side)
 
+    def object_pose(self, name: str) -> np.ndarray:
+        """World (odometry) 4x4 pose of one of the task's objects."""
+        if name not in self.task.objects:
+            raise ValueError(f"{self.task.name} has no object {name!r}; its objects: {list(self.task.objects)}")
+        return body_pose(self.model, self.data, name)
+
+    def object_poses_base(self) -> dict[str, np.ndarray]:
+        """Every object's pose in the current base frame."""
+        base_inv = invert_pose(self.base_pose())
+        return {name: base_inv @ world for name, world in self.task.object_poses(self.model, self.data).items()}
+
     def base_twist(self) -> np.ndarray:
         """[v; ω] of the base in the base frame (MuJoCo's free-joint velocity is world-linear)."""
         rot = self.data.xmat[self._base_id].reshape(3, 3)
@@ -177,6 +177,8 @@ class SimEnv:
         for side in ("left", "right"):
             f, t = self.wrench.compute(self.data, side)
             obs[f"wrench_{side}"] = np.concatenate([f, t])
+        for name, in_base in self.object_poses_base().items():
+            obs[f"objects/{name}"] = in_base
         if images:
             for name, image in self.render().items():
                 obs[f"images/{name}"] = image

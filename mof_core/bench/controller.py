@@ -11,17 +11,26 @@ sensor inputs are timed separately. The budget is p99 ≤ 0.5 ms per cycle of wa
 Wall-clock percentiles include the time the OS gave the CPU to other processes; on a loaded
 shared machine they measure the neighbours. The JSON therefore also reports the cycle's own CPU
 time (CLOCK_THREAD_CPUTIME_ID) and the load average, and ``--realtime`` runs the loop under
-SCHED_FIFO (as a robot's control process would run; needs the privilege) so that only the code
-is measured.
+SCHED_FIFO (as a robot's control process would run) so that only the code is measured; without
+the privilege the run goes on at normal priority and the JSON says why (``realtime_error``).
+
+The loop runs as controller_node runs it: Python's garbage collector kept out of the cycle
+(`mof_core.control.gc_policy.OutOfLoopCollector`, its collections timed separately as
+``gc_after_cycle``; ``--gc auto`` leaves CPython's automatic collector on, for comparison), and
+BLAS limited to ``--threads`` threads through the loaded OpenBLAS itself (numpy is imported
+before this module runs, so setting OPENBLAS_NUM_THREADS here would change nothing; the JSON
+reports the count OpenBLAS reads back).
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import json
 import os
 import platform
+import sys
 import time
 
 import numpy as np
@@ -37,10 +46,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--replan-period", type=float, default=1.6, help="seconds between chunks")
     parser.add_argument("--radius", type=float, default=0.05, help="radius of the hands' circles (m)")
     parser.add_argument("--period", type=float, default=4.0, help="period of the hands' circles (s)")
-    parser.add_argument("--threads", type=int, default=1, help="BLAS threads (numpy)")
+    parser.add_argument("--threads", type=int, default=1, help="BLAS threads (numpy's OpenBLAS, set at run time)")
     parser.add_argument(
-        "--realtime", action="store_true", help="run the loop under SCHED_FIFO priority 10 (as a robot's control process)"
+        "--realtime",
+        action="store_true",
+        help="run the loop under SCHED_FIFO priority 10 (as a robot's control process); without the privilege, "
+        "runs at normal priority and says so",
     )
+    parser.add_argument(
+        "--gc",
+        choices=("outside", "auto"),
+        default="outside",
+        help="outside: the garbage collector runs between cycles, as in controller_node (default); auto: CPython's",
+    )
+
+
+#: Exported setters of the OpenBLAS builds numpy ships (scipy-openblas, 64-bit ints) or links.
+_OPENBLAS_SYMBOLS = (
+    ("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+    ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+    ("openblas_set_num_threads", "openblas_get_num_threads"),
+)
+
+
+def set_blas_threads(n: int) -> int | None:
+    """Set the thread count of every OpenBLAS this process has loaded; returns the count the
+    library reads back (None: no OpenBLAS found, e.g. another BLAS or not Linux).
+
+    Environment variables are read once when OpenBLAS loads, i.e. when numpy is imported, which
+    happens before any subcommand runs: only the library's own setter works at this point.
+    """
+    if n < 1:
+        raise ValueError(f"BLAS threads must be >= 1, got {n}")
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
+    except OSError:
+        return None
+    result: int | None = None
+    for path in paths:
+        lib = ctypes.CDLL(path)
+        for setter, getter in _OPENBLAS_SYMBOLS:
+            if hasattr(lib, setter) and hasattr(lib, getter):
+                getattr(lib, setter)(ctypes.c_int(n))
+                result = int(getattr(lib, getter)())
+                break
+    return result
 
 
 def _stats(samples: np.ndarray) -> dict[str, float]:
@@ -63,9 +114,12 @@ def run_benchmark(
     period: float = 4.0,
     progress: bool = True,
     pause_every: int = 0,
+    collector: str = "outside",
 ) -> dict[str, object]:
     """Run the benchmark; ``pause_every`` > 0 sleeps 1 ms (untimed) after that many cycles, which
-    keeps a SCHED_FIFO loop under the kernel's real-time throttling (95 % of each second)."""
+    keeps a SCHED_FIFO loop under the kernel's real-time throttling (95 % of each second).
+    ``collector``: "outside" (gc between cycles, untimed in ``cycle``, timed as ``gc_after_cycle``)
+    or "auto" (CPython's automatic collection, wherever it lands)."""
     import pinocchio as pin
     from tqdm import tqdm
 
@@ -73,6 +127,7 @@ def run_benchmark(
     from mof_core.action_space import ActionLayout
     from mof_core.control.chunk import ActionChunkData
     from mof_core.control.controller import TRACKING, WholeBodyController
+    from mof_core.control.gc_policy import OutOfLoopCollector
 
     controller = WholeBodyController()
     model = controller.model
@@ -119,8 +174,21 @@ def run_benchmark(
     errors = np.zeros(total)
     next_chunk = 0.0
     t = 0.0
+    gc_s: list[float] = []
+    gc_in_cycle = np.zeros(total, dtype=bool)
+    gc_running = [False]
+
+    def on_gc(phase: str, _info: dict[str, int]) -> None:
+        if phase == "start" and gc_running[0]:
+            gc_in_cycle[n] = True
+
     gc.collect()
+    out_of_loop = OutOfLoopCollector()
+    if collector == "outside":
+        out_of_loop.enter()
+    gc.callbacks.append(on_gc)
     bar = tqdm(range(total), desc="controller cycles", disable=not progress, mininterval=1.0)
+    n = 0
     for n in bar:
         t += dt
         t0 = time.perf_counter()
@@ -136,9 +204,11 @@ def run_benchmark(
                 raise RuntimeError(f"benchmark chunk refused: {reason}")
             next_chunk = t + replan_period
         c2 = time.thread_time_ns()
+        gc_running[0] = True
         t2 = time.perf_counter()
         out = controller.step(t)
         t3 = time.perf_counter()
+        gc_running[0] = False
         cycle_cpu_s[n] = (time.thread_time_ns() - c2) * 1e-9
         cycle_s[n] = t3 - t2
         input_s[n] = t1 - t0
@@ -151,8 +221,13 @@ def run_benchmark(
         joints[n_act:] += dt * velocity[n_act:]
         v, w = drive.base_velocity(float(velocity[n_act]), float(velocity[n_act + 1]))
         base = base @ pin.exp6(pin.Motion(drive.twist_matrix @ np.array([v, w]) * dt)).homogeneous
+        t4 = time.perf_counter()
+        if out_of_loop.after_cycle() >= 0:
+            gc_s.append(time.perf_counter() - t4)
         if pause_every and n % pause_every == pause_every - 1:
             time.sleep(0.001)
+    gc.callbacks.remove(on_gc)
+    out_of_loop.exit()
     timed = slice(warmup, total)
     cycle = _stats(cycle_s[timed])
     result: dict[str, object] = {
@@ -165,6 +240,9 @@ def run_benchmark(
         "qp_solve": _stats(qp_s[timed]),
         "inputs": _stats(input_s[timed]),
         "submit_chunk": _stats(np.array(submit_s)) | {"count": len(submit_s)},
+        "gc": collector,
+        "gc_collections_in_cycles": int(gc_in_cycle[timed].sum()),
+        "gc_after_cycle": (_stats(np.array(gc_s)) if gc_s else {}) | {"count": len(gc_s)},
         "budget_p99_us": BUDGET_P99_S * 1e6,
         "meets_budget": bool(cycle["p99_us"] <= BUDGET_P99_S * 1e6),
         "modes": modes,
@@ -183,25 +261,35 @@ def run_benchmark(
 def run(args: argparse.Namespace) -> int:
     if args.cycles < 1 or args.warmup < 0:
         raise SystemExit("mof bench controller: --cycles must be >= 1 and --warmup >= 0")
-    # The matrices are tiny: BLAS threads only add overhead (set before numpy loads its BLAS).
+    if args.threads < 1:
+        raise SystemExit("mof bench controller: --threads must be >= 1")
+    # The matrices are tiny: BLAS threads only add overhead. numpy (and with it OpenBLAS, which
+    # reads its environment once) is loaded already: set the count in the library.
+    blas_threads = set_blas_threads(args.threads)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, str(args.threads))
+        os.environ[var] = str(args.threads)  # for child processes
     realtime = False
+    realtime_error = ""
     if args.realtime:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
             realtime = True
         except (AttributeError, PermissionError, OSError) as exc:
-            raise SystemExit(f"mof bench controller: --realtime needs SCHED_FIFO privileges ({exc})") from exc
+            realtime_error = f"SCHED_FIFO not permitted ({exc}): ran at normal priority"
+            print(f"mof bench controller: --realtime: {realtime_error}", file=sys.stderr)
     try:
         result = run_benchmark(
             args.cycles, args.warmup, args.replan_period, args.radius, args.period, not args.json,
-            pause_every=20 if realtime else 0,
+            pause_every=20 if realtime else 0, collector=args.gc,
         )  # fmt: skip
     finally:
         if realtime:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     result["realtime"] = realtime
+    result["realtime_requested"] = bool(args.realtime)
+    if realtime_error:
+        result["realtime_error"] = realtime_error
+    result["blas_threads"] = blas_threads
     if args.json:
         print(json.dumps(result))
     else:

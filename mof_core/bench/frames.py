@@ -15,6 +15,9 @@ default) and the paper's 4 experts:
 next to ``unet_forward_us``: one forward of `mof_core.models.unet1d.ConditionalUnet1D` in the
 paper configuration (down dims 256/512/1024, kernel 5, step embedding 128) at the same batch and
 horizon. ``ratio`` = per_step_normalized / unet_forward (the target is < 1 %).
+``planned_vs_normalized_max_abs`` (the planned and the direct path on the same inputs) and
+``round_trip_max_abs`` (each expert's state taken back to the canonical frame) check that the
+timed paths compute the frame change they claim to.
 """
 
 from __future__ import annotations
@@ -123,6 +126,14 @@ def measure(args: argparse.Namespace) -> dict[str, object]:
         raw_med, raw_min = _time_us(raw_step, args.repeats, device=d)
         val_med, _ = _time_us(raw_step_validated, args.repeats, device=d)
         setup_med, _ = _time_us(setup, max(args.repeats // 3, 10), device=d)
+        # the two timed hot paths must compute the same thing, or their times say nothing
+        xe_norm = ops.states_to_experts(x, Ts, experts, validate=False)
+        eps_norm = ops.noises_to_canonical(eps_e, Ts, experts, validate=False)
+        xe_plan, eps_plan = plan.states_to_experts(x), plan.noises_to_canonical(eps_e)
+        planned_diff = max(float((xe_norm - xe_plan).abs().max()), float((eps_norm - eps_plan).abs().max()))
+        # and the 𝒯 of a step must be undone by the 𝐓⁻¹ of the next (the map is a change of frame)
+        round_trip = ops.states_to_canonical(xe_norm, Ts, experts, validate=False)
+        round_trip_diff = float((round_trip - x.expand_as(round_trip)).abs().max())
 
     from mof_core.models.unet1d import ConditionalUnet1D
 
@@ -158,6 +169,8 @@ def measure(args: argparse.Namespace) -> dict[str, object]:
         "ratio": round(ratio, 5),
         "ratio_percent": round(100 * ratio, 3),
         "ratio_planned_percent": round(100 * plan_med / unet_med, 3),
+        "planned_vs_normalized_max_abs": planned_diff,
+        "round_trip_max_abs": round_trip_diff,
         "under_1_percent": bool(ratio < 0.01),
     }
 

@@ -79,6 +79,16 @@ class DifferentialDrive:
             wheel_signs=(signs[0], signs[1]),
         )
 
+    @classmethod
+    def rby1(cls) -> DifferentialDrive:
+        """The RB-Y1's drive from `robot_model`'s constants, without loading a model."""
+        return cls(
+            wheel_radius=float(robot_model.WHEEL_RADIUS),
+            wheel_separation=float(robot_model.WHEEL_SEPARATION),
+            axle_centre=robot_model.WHEEL_AXLE_CENTRE,
+            wheel_signs=robot_model.WHEEL_AXIS_SIGNS,
+        )
+
     @property
     def twist_matrix(self) -> np.ndarray:
         """B (6×2): base body twist of the base origin from (v, ω)."""

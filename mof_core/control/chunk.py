@@ -9,9 +9,11 @@ at ``stamp``). Action i is due at ``stamp + i·dt``.
 (a ValueError) naming the problem: non-finite numbers, a size that does not match horizon ×
 action_dim, channel names that are no known layout (20-D ``ActionLayout.bimanual()`` or 23-D
 ``ActionLayout.real()`` with the head look-at point; the controller needs one gripper command per
-hand, so the 30-D finger layout is refused), a bad dt, or rotation columns that name no rotation.
-Rotation columns are projected onto SO(3) with Gram-Schmidt (policies emit slightly
-non-orthonormal columns): R = GS(c¹, c²).
+hand, so the 30-D finger layout is refused), a bad dt, or rotation columns that name no rotation:
+columns whose angle's sine |c¹×c²| / (|c¹||c²|) is below ``scheduler.min_rotation_column_sine``
+(nearly parallel or zero columns: Gram-Schmidt would turn a tiny difference of them into a full
+axis, and the wrist would spin toward it). Accepted columns are projected onto SO(3) with
+Gram-Schmidt (policies emit slightly non-orthonormal columns): R = GS(c¹, c²).
 """
 
 from __future__ import annotations
@@ -99,6 +101,16 @@ def decode_chunk(chunk: ActionChunkData, config: SchedulerConfig) -> DecodedChun
     for k, side in enumerate(("left", "right")):
         arm = layout.arm(side)
         positions[:, k] = actions[:, arm.position]
+        c1, c2 = actions[:, arm.rot_col1], actions[:, arm.rot_col2]
+        norms = np.linalg.norm(c1, axis=-1) * np.linalg.norm(c2, axis=-1)
+        cross = np.linalg.norm(np.cross(c1, c2), axis=-1)
+        sine = np.divide(cross, norms, out=np.zeros_like(cross), where=norms > 0.0)
+        if float(sine.min()) < config.min_rotation_column_sine:
+            i = int(sine.argmin())
+            raise ChunkRejected(
+                f"chunk {side} rotation columns are nearly parallel at step {i} (|c1×c2|/(|c1||c2|) = "
+                f"{sine[i]:.1e} < scheduler.min_rotation_column_sine {config.min_rotation_column_sine:g})"
+            )
         try:
             rotations[:, k] = rotation.gram_schmidt(actions[:, arm.rot_col1], actions[:, arm.rot_col2])
         except ValueError as exc:

@@ -69,7 +69,9 @@ class SchedulerConfig:
 
     A chunk is stale when ``now - stamp > chunk_timeout_s`` (on arrival it is then rejected;
     while executing, the controller holds once its newest chunk is that old). A chunk stamped
-    more than ``future_tolerance_s`` ahead of ``now`` is rejected (a clock mismatch).
+    more than ``future_tolerance_s`` ahead of ``now`` is rejected (a clock mismatch); the same
+    tolerance applies to every sensor stamp (joint states, odometry, wrenches), so a sender whose
+    clock runs slightly ahead is treated alike on every input.
     """
 
     chunk_timeout_s: float = 5.0
@@ -81,9 +83,17 @@ class SchedulerConfig:
     #: A target (or look-at point) further than this from the base origin is refused (m):
     #: no reachable target is, garbage (an unnormalized prediction) is.
     max_target_distance_m: float = 3.0
+    #: Rotation columns c¹, c² with |c¹×c²| / (|c¹||c²|) (the sine of their angle) below this are
+    #: refused: Gram-Schmidt's second axis then comes from a difference of nearly equal vectors,
+    #: and an error δ in a column turns the frame by ~δ/sine. At 0.01 (0.57°) a policy's 1e-3
+    #: noise already turns it by 0.1 rad; float32's 6e-8 resolution alone is far below that.
+    min_rotation_column_sine: float = 0.01
 
     def __post_init__(self) -> None:
         _positive("scheduler.chunk_timeout_s", self.chunk_timeout_s)
+        _positive("scheduler.min_rotation_column_sine", self.min_rotation_column_sine)
+        if self.min_rotation_column_sine >= 1.0:
+            raise ValueError(f"scheduler.min_rotation_column_sine must be in (0, 1), got {self.min_rotation_column_sine!r}")
         _non_negative("scheduler.gripper_tolerance", self.gripper_tolerance)
         _positive("scheduler.max_target_distance_m", self.max_target_distance_m)
         _non_negative("scheduler.future_tolerance_s", self.future_tolerance_s)
@@ -107,8 +117,22 @@ class InputConfig:
     odom_lookup_tolerance_s: float = 0.05
     #: A joint measured further than this outside its limits is not trusted (hold).
     joint_limit_tolerance_rad: float = 0.05
+    #: Odometry discontinuity bound: between two readings Δt apart the base may move at most
+    #: ``odom_max_speed_m_s``·Δt + ``odom_jump_margin_m`` and turn at most
+    #: ``odom_max_yaw_rate_rad_s``·Δt + ``odom_jump_margin_rad`` (Δt capped at odom_timeout_s).
+    #: The RB-Y1's wheels (3.14 rad/s, r 0.1 m, track 0.53 m) give 0.31 m/s and 1.18 rad/s, and
+    #: the QP never commands more: the bounds add ~60 % for slip and estimator noise, the
+    #: margins a reading's noise. Beyond them the odometry frame itself moved (relocalization,
+    #: a driver restart): every target anchored in it is dropped and the robot holds until a
+    #: chunk stamped after the jump arrives.
+    odom_max_speed_m_s: float = 0.5
+    odom_max_yaw_rate_rad_s: float = 2.0
+    odom_jump_margin_m: float = 0.02
+    odom_jump_margin_rad: float = 0.05
 
     def __post_init__(self) -> None:
+        for name in ("odom_max_speed_m_s", "odom_max_yaw_rate_rad_s", "odom_jump_margin_m", "odom_jump_margin_rad"):
+            _positive(f"inputs.{name}", getattr(self, name))
         _positive("inputs.joint_state_timeout_s", self.joint_state_timeout_s)
         _positive("inputs.odom_timeout_s", self.odom_timeout_s)
         _positive("inputs.wrench_timeout_s", self.wrench_timeout_s)
@@ -186,6 +210,8 @@ class IKConfig:
     torso_posture_weight: float = 200.0
     arm_posture_weight: float = 0.0
     joint_regularization_weight: float = 10.0
+    #: The paper's base weights: they penalize the base's displacement over one control period
+    #: in a velocity-space objective, so the displacement QP applies them times dt (``ik_qp``).
     base_translation_weight: float = 5000.0
     base_rotation_weight: float = 5000.0
     damping: float = 1e-6
@@ -212,8 +238,26 @@ class IKConfig:
     velocity_limit_scale: float = 1.0
     qp_iteration_limit: int = 1000
     qp_primal_tolerance: float = 1e-6
+    #: Acceleration bounds around the previous command, |u − u_prev| ≤ a_max·dt (not in the
+    #: paper). Without them a target that steps 5 cm moved a joint from 0 to 1.5 rad/s in one
+    #: 10 ms cycle (0.3 m: 3.1 rad/s, its limit). Arms 10 rad/s² (below the 7.5–20 rad/s² of
+    #: common 7-DoF arms' datasheets, e.g. Franka's): an arm joint reaches 1 rad/s in 0.1 s, far
+    #: above what the 1 Hz-filtered targets need. Torso 5 rad/s²: it carries both arms. Base
+    #: 1 m/s² and 2 rad/s²: the top speed (0.31 m/s, 1.18 rad/s) in 0.3–0.6 s, gentle for a
+    #: base carrying a torso 1.2 m high. A hold still commands zero at once (a stop).
+    arm_acceleration_limit: float = 10.0
+    torso_acceleration_limit: float = 5.0
+    base_linear_acceleration_limit: float = 1.0
+    base_yaw_acceleration_limit: float = 2.0
 
     def __post_init__(self) -> None:
+        for name in (
+            "arm_acceleration_limit",
+            "torso_acceleration_limit",
+            "base_linear_acceleration_limit",
+            "base_yaw_acceleration_limit",
+        ):
+            _positive(f"ik.{name}", getattr(self, name))
         for name in (
             "position_weight",
             "orientation_weight",

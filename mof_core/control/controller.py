@@ -2,19 +2,27 @@
 
 Per cycle (DESIGN.md, "The loop"):
 
-1. wrench guard: a fresh wrist reading over the limits latches it (zero velocity from this cycle,
-   the first to see the reading, on; only `reset_guard` releases it);
-2. input checks: joint states, odometry and wrenches present, finite and not older than their
-   timeouts; no refused chunk since the last accepted one; a chunk not older than the chunk
-   timeout; joints within their limits (plus a tolerance). Anything else holds: zero velocity,
-   mode ``holding`` with the reason;
+1. wrench guard: every wrist reading is judged as it arrives (`set_wrench`), so a single sample
+   over the limits latches it even when a 1 kHz sensor sends ten readings per cycle; the next
+   cycle and every later one command zero velocity (only `reset_guard` releases it);
+2. input checks: joint states, odometry and wrenches present, finite, not older than their
+   timeouts and not stamped more than ``scheduler.future_tolerance_s`` ahead; no odometry jump
+   (a pose change the base cannot drive, see ``InputConfig``) since the last accepted chunk; no
+   refused chunk since the last accepted one; a chunk not older than the chunk timeout; joints
+   within their limits (plus a tolerance). Anything else holds: zero velocity, mode ``holding``
+   with the reason;
 3. scheduler: the queued odom-frame targets interpolated at ``now`` (positions linearly,
    rotations on SO(3));
 4. 1 Hz low-pass on the interpolated targets (restarted at the measured poses whenever tracking
    (re)starts, so leaving a hold never jumps);
 5. admittance offset from the wrist wrenches;
 6. whole-body differential IK QP (Pinocchio + daqp) → torso/arm rates and the base (v, ω) →
-   wheel rates; the head pans/tilts toward the look-at point when the chunk carries one.
+   wheel rates, each within its acceleration limit of the previous cycle's command (zero after a
+   hold); the head pans/tilts toward the look-at point when the chunk carries one.
+
+A chunk identical to the last accepted one (stamp, dt, channels and actions: a redelivery) is
+ignored; a chunk stamped up to ``future_tolerance_s`` ahead of the newest odometry (a clock
+offset) is anchored at the newest base pose.
 
 Modes, by precedence: ``latched`` > ``holding`` > ``idle`` (no chunk received yet) > ``tracking``.
 Every non-tracking cycle commands zero velocity with the grippers at their last command; before
@@ -36,7 +44,7 @@ import pinocchio as pin
 
 from mof_core import robot_model
 from mof_core.control.admittance import Admittance
-from mof_core.control.chunk import ActionChunkData, ChunkRejected, decode_chunk
+from mof_core.control.chunk import ActionChunkData, ChunkRejected, DecodedChunk, decode_chunk
 from mof_core.control.config import ControllerConfig
 from mof_core.control.guard import WrenchGuard
 from mof_core.control.head import HeadPointer
@@ -143,8 +151,18 @@ class WholeBodyController:
         self._wrench = np.zeros((2, 6))
         self._wrench_stamp = np.full(2, -math.inf)
         self._wrench_fault = ["no wrench received yet", "no wrench received yet"]
-        self._new_wrench = [False, False]
         self._chunk_fault = ""
+        #: A chunk stamped after the newest odometry, waiting for odometry at its stamp.
+        self._pending: DecodedChunk | None = None
+        # Odometry jump: the reason (held until a chunk stamped at or after the jump arrives).
+        self._odom_jump = ""
+        self._odom_jump_stamp = -math.inf
+        self._last_chunk: ActionChunkData | None = None
+        self._last_chunk_actions = np.zeros(0)
+        #: Chunks ignored as exact duplicates of the last accepted one.
+        self.duplicate_chunks = 0
+        #: The previous cycle's QP command u (zeros after a hold), for the acceleration limits.
+        self._previous_u = np.zeros(N_BASE + len(QP_JOINTS))
         self._any_chunk = False
         self._gripper = np.zeros(2)
         self._gripper_known = False
@@ -237,11 +255,39 @@ class WholeBodyController:
             return
         if stamp <= self._odom_stamp:
             return
+        if len(self.odom):
+            self._check_odom_jump(float(stamp), pose)
         self.odom.append(float(stamp), pose)
         self._odom_position[:] = pose[:3, 3]
         self._odom_quat[:] = pin.Quaternion(R).coeffs()  # x, y, z, w
         self._odom_stamp = float(stamp)
         self._odom_fault = ""
+
+    def _check_odom_jump(self, stamp: float, pose: np.ndarray) -> None:
+        """Compare a reading with the previous one: ‖Δp‖ ≤ v_max·Δt + m, angle(R₀ᵀR) ≤ ω_max·Δt + m_r
+        (Δt capped at the odometry timeout). Beyond it the odometry frame moved: drop every target
+        anchored in the old one (the queue and the history) and hold until a chunk stamped at or
+        after ``stamp`` arrives. The base cannot drive faster than its wheels, whatever it was
+        commanded, so the bound needs no model of the command."""
+        inputs = self.config.inputs
+        previous = self.odom.latest_pose()
+        dt = min(stamp - self._odom_stamp, inputs.odom_timeout_s)
+        dp = float(np.linalg.norm(pose[:3, 3] - previous[:3, 3]))
+        cos = 0.5 * (float(np.sum(previous[:3, :3] * pose[:3, :3])) - 1.0)
+        angle = math.acos(max(-1.0, min(1.0, cos)))
+        bound_p = inputs.odom_max_speed_m_s * dt + inputs.odom_jump_margin_m
+        bound_r = inputs.odom_max_yaw_rate_rad_s * dt + inputs.odom_jump_margin_rad
+        if dp <= bound_p and angle <= bound_r:
+            return
+        self._odom_jump = (
+            f"odometry jumped {dp:.3f} m / {math.degrees(angle):.1f}° in {stamp - self._odom_stamp:.3f} s "
+            f"(bound {bound_p:.3f} m / {math.degrees(bound_r):.1f}° from inputs.odom_max_speed_m_s, "
+            "odom_max_yaw_rate_rad_s and the margins): targets anchored in the old odometry dropped, "
+            "waiting for a chunk stamped after the jump"
+        )
+        self._odom_jump_stamp = stamp
+        self.odom.clear()
+        self.queue.clear()
 
     def input_fault(self, source: str, reason: str) -> None:
         """A message that could not even be read (the node's converter refused it): hold.
@@ -278,63 +324,154 @@ class WholeBodyController:
         self._wrench[k, 3:] = t
         self._wrench_stamp[k] = float(stamp)
         self._wrench_fault[k] = ""
-        self._new_wrench[k] = True
+        # Judged here, on every sample: the cycle sees only the newest one.
+        self.guard.check(side, self._wrench[k, :3], self._wrench[k, 3:])
 
     def submit_chunk(self, chunk: ActionChunkData, now: float) -> str:
         """Queue a chunk; returns "" when accepted, else the reason it was refused.
 
-        A refused chunk holds the robot until a valid chunk arrives.
+        A refused chunk holds the robot until a valid chunk arrives. An exact duplicate of the last
+        accepted chunk (a redelivery) is ignored and returns "".
         """
+        if self._is_duplicate(chunk):
+            self.duplicate_chunks += 1
+            return ""
         try:
             decoded = decode_chunk(chunk, self.config.scheduler)
             self.queue.check_timing(decoded.stamp, decoded.times, now)
-            try:
-                base = self.odom.lookup(decoded.stamp)
-            except LookupError as exc:
-                raise ChunkRejected(f"cannot anchor the chunk in odom: {exc}") from exc
-            R, t = base[:3, :3], base[:3, 3]
-            # ᵒT_target = ᵒT_b(stamp) · ᵇT_target
-            positions = decoded.positions @ R.T + t
-            rotations = R @ decoded.rotations  # broadcast over (step, arm)
-            look = None if decoded.look_at is None else decoded.look_at @ R.T + t
-            anchored = type(decoded)(decoded.stamp, decoded.times, positions, rotations, decoded.grippers, look)
-            self.queue.submit(anchored, now)
+            if decoded.stamp < self._odom_jump_stamp:
+                raise ChunkRejected(
+                    f"chunk stamped {decoded.stamp:.3f}, before the odometry jump at {self._odom_jump_stamp:.3f}: "
+                    "its base frame is in the old odometry"
+                )
+            if decoded.stamp <= now and self._odometry_behind(decoded.stamp):
+                # The odometry of the chunk's stamp is still on its way (the odometry stream lags
+                # the policy's): keep tracking the current chunk and anchor this one once it is
+                # in (`_anchor_pending`), instead of refusing it and holding for a replan period.
+                self._pending = decoded
+            else:
+                self._pending = None
+                self._queue_anchored(decoded, now)
         except ChunkRejected as exc:
             self._chunk_fault = f"chunk refused: {exc}"
             return str(exc)
         self._chunk_fault = ""
+        self._odom_jump = ""
         self._any_chunk = True
+        self._last_chunk = chunk
+        self._last_chunk_actions = np.array(chunk.actions, copy=True)
         return ""
+
+    def _is_duplicate(self, chunk: ActionChunkData) -> bool:
+        last = self._last_chunk
+        return (
+            last is not None
+            and chunk.stamp == last.stamp
+            and chunk.dt == last.dt
+            and chunk.horizon == last.horizon
+            and chunk.frame_id == last.frame_id
+            and tuple(chunk.channel_names) == tuple(last.channel_names)
+            and np.array_equal(np.asarray(chunk.actions), self._last_chunk_actions)
+        )
+
+    def _odometry_behind(self, stamp: float) -> bool:
+        """Whether odometry at ``stamp`` has not arrived yet (the newest reading is older than
+        the stamp by more than the lookup tolerance, but some odometry exists). Only for a stamp
+        not ahead of the controller's clock: one ahead of it is a clock offset (`_anchor_pose`)."""
+        if len(self.odom) == 0:
+            return False
+        return stamp - self.odom.latest_time > self.config.inputs.odom_lookup_tolerance_s
+
+    def _queue_anchored(self, decoded: DecodedChunk, now: float) -> None:
+        """Anchor a decoded chunk in odom at its stamp and queue it (raises ChunkRejected)."""
+        base = self._anchor_pose(decoded.stamp, now)
+        R, t = base[:3, :3], base[:3, 3]
+        # ᵒT_target = ᵒT_b(stamp) · ᵇT_target
+        positions = decoded.positions @ R.T + t
+        rotations = R @ decoded.rotations  # broadcast over (step, arm)
+        look = None if decoded.look_at is None else decoded.look_at @ R.T + t
+        anchored = type(decoded)(decoded.stamp, decoded.times, positions, rotations, decoded.grippers, look)
+        self.queue.submit(anchored, now)
+
+    def _anchor_pending(self, now: float) -> None:
+        """Queue the pending chunk once odometry at its stamp is in. Waiting is safe: the pending
+        chunk commands nothing until it is anchored, the current chunk goes on (and a stale
+        odometry stream holds the robot by itself). It is refused (hold) when its odometry has
+        not come within the chunk timeout, after which it would be refused as too old anyway."""
+        pending = self._pending
+        if pending is None:
+            return
+        if self._odometry_behind(pending.stamp):
+            late = now - pending.stamp
+            timeout = self.config.scheduler.chunk_timeout_s
+            if late > timeout:
+                self._pending = None
+                self._chunk_fault = (
+                    f"chunk refused: no odometry at its stamp {pending.stamp:.3f} within {late:.3f} s "
+                    f"(scheduler.chunk_timeout_s {timeout:g})"
+                )
+            return
+        self._pending = None
+        try:
+            self._queue_anchored(pending, now)
+        except ChunkRejected as exc:
+            self._chunk_fault = f"chunk refused: {exc}"
+
+    def _anchor_pose(self, stamp: float, now: float) -> np.ndarray:
+        """ᵒT_b at a chunk's stamp. A stamp ahead of the newest (fresh) odometry, up to the future
+        tolerance `check_timing` already enforced, is a clock offset: the newest pose is the best
+        estimate of the base at that stamp."""
+        try:
+            latest = self.odom.latest_time
+            if stamp > latest and now - latest <= self.config.inputs.odom_timeout_s:
+                return self.odom.latest_pose().copy()
+            return self.odom.lookup(stamp)
+        except LookupError as exc:
+            raise ChunkRejected(f"cannot anchor the chunk in odom: {exc}") from exc
 
     def reset_guard(self) -> None:
         """/wbc/reset_guard: release the latched wrench guard."""
         self.guard.reset()
 
     # ------------------------------------------------------------------------------ cycle
+    def _stamp_fault(self, what: str, stamp: float, now: float, timeout: float, timeout_name: str) -> str:
+        """"" when ``stamp`` is fresh: at most ``timeout`` old, at most future_tolerance_s ahead
+        (one tolerance for every input's clock offset, chunks included)."""
+        age = now - stamp
+        if age > timeout:
+            return f"{what} {age:.3f} s old (inputs.{timeout_name} {timeout:g})"
+        future = self.config.scheduler.future_tolerance_s
+        if -age > future:
+            return f"{what} stamped {-age:.3f} s in the future (scheduler.future_tolerance_s {future:g})"
+        return ""
+
     def _input_fault(self, now: float) -> str:
         inputs = self.config.inputs
         if self._joint_fault:
             return self._joint_fault
-        age = now - self._joint_stamp
-        if abs(age) > inputs.joint_state_timeout_s:
-            return f"joint states are {age:.3f} s old (inputs.joint_state_timeout_s {inputs.joint_state_timeout_s:g})"
+        fault = self._stamp_fault("joint states are", self._joint_stamp, now, inputs.joint_state_timeout_s, "joint_state_timeout_s")
+        if fault:
+            return fault
         if self._odom_fault:
             return self._odom_fault
-        age = now - self._odom_stamp
-        if abs(age) > inputs.odom_timeout_s:
-            return f"odometry is {age:.3f} s old (inputs.odom_timeout_s {inputs.odom_timeout_s:g})"
+        fault = self._stamp_fault("odometry is", self._odom_stamp, now, inputs.odom_timeout_s, "odom_timeout_s")
+        if fault:
+            return fault
         if inputs.require_wrench:
             for k in range(2):
                 if self._wrench_fault[k]:
                     return self._wrench_fault[k]
-                age = now - self._wrench_stamp[k]
-                if abs(age) > inputs.wrench_timeout_s:
-                    return f"{SIDES[k]} wrench is {age:.3f} s old (inputs.wrench_timeout_s {inputs.wrench_timeout_s:g})"
+                fault = self._stamp_fault(
+                    f"{SIDES[k]} wrench is", float(self._wrench_stamp[k]), now, inputs.wrench_timeout_s, "wrench_timeout_s"
+                )
+                if fault:
+                    return fault
         return ""
 
     def _hold(self, now: float, mode: str, reason: str) -> ControlOutput:
         out = self.output
         out.velocity[:] = 0.0
+        self._previous_u[:] = 0.0
         out.position[: len(REQUIRED_JOINTS)] = self._joint_positions
         out.position[len(REQUIRED_JOINTS) :] = self._wheel_positions
         out.gripper[:] = self._gripper
@@ -368,8 +505,11 @@ class WholeBodyController:
         self._odom_stamp = -math.inf
         self._joint_stamp = -math.inf
         self._wrench_stamp[:] = -math.inf
-        self._new_wrench = [False, False]
         self._chunk_fault = ""
+        self._pending = None
+        self._odom_jump = ""
+        self._odom_jump_stamp = -math.inf
+        self._last_chunk = None
         self._any_chunk = False
         self._gripper_known = False
         self._mode = IDLE
@@ -382,17 +522,16 @@ class WholeBodyController:
             self._last_now = now
             return self._hold(now, IDLE, f"clock jumped back to {now:.3f} s: chunk and odometry histories cleared")
         self._last_now = now
-        # 1. Guard, on every fresh finite reading.
-        for k in range(2):
-            if self._new_wrench[k]:
-                self._new_wrench[k] = False
-                self.guard.check(SIDES[k], self._wrench[k, :3], self._wrench[k, 3:])
+        self._anchor_pending(now)
+        # 1. Guard: every reading was judged on arrival (set_wrench).
         if self.guard.latched:
             return self._hold(now, LATCHED, self.guard.reason())
         # 2. Inputs.
         fault = self._input_fault(now)
         if fault:
             return self._hold(now, HOLDING, fault)
+        if self._odom_jump:
+            return self._hold(now, HOLDING, self._odom_jump)
         if self._chunk_fault:
             return self._hold(now, HOLDING, self._chunk_fault)
         if not self._any_chunk:
@@ -432,10 +571,13 @@ class WholeBodyController:
             self.admittance[k].update(wrench[:3], wrench[3:], R_ee, filt.rotation)
             self.admittance[k].apply(filt.position, filt.rotation, out.target_positions[k], out.target_rotations[k])
         # 6. IK, with the commanded targets' motion over the last cycle fed forward.
-        result = ik.solve(q, out.target_positions, out.target_rotations, cfg.ik.feedforward, restart)
+        if restart:
+            self._previous_u[:] = 0.0  # the hold before commanded zero
+        result = ik.solve(q, out.target_positions, out.target_rotations, cfg.ik.feedforward, restart, self._previous_u)
         self.last_ik = result
         if not result.ok:
             return self._hold(now, HOLDING, result.reason)
+        self._previous_u[:] = result.velocity
         velocity = out.velocity
         velocity[:] = 0.0
         velocity[self._cmd_qp] = result.velocity[N_BASE:]

@@ -1,10 +1,11 @@
 """Wrench safety guard (issue item 5).
 
 The guard latches as soon as a wrist reading exceeds ‖F‖ > F_max (120 N) or ‖τ‖ > τ_max
-(12 N·m). The controller checks it at the start of every cycle, so the first cycle that sees the
-reading (the cycle after the threshold was crossed) and every later one command zero velocity and
-report ``latched`` with the side and the wrench that tripped it. Only `reset` releases it; a
-reading still over the limit then latches it again on the next check.
+(12 N·m). The controller judges every reading as it arrives (`WholeBodyController.set_wrench`),
+not only the newest one per cycle: a single sample of a 1 kHz sensor between in-limit ones
+latches it. The next cycle and every later one command zero velocity and report ``latched``
+with the side and the wrench that tripped it. Only `reset` releases it; the next reading still
+over the limit latches it again.
 """
 
 from __future__ import annotations

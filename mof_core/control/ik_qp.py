@@ -13,7 +13,8 @@ W = diag(w), so the objective is a weighted least-squares problem with weights w
 * torso posture toward the nominal torso joints (PostureTask), cost 200, gain ``posture_gain``;
   arm posture likewise with cost 0 (disabled, as in the paper);
 * joint-velocity regularization (pink's DampingTask): ½‖10 Δq_joints‖²;
-* the base (a FrameTask on the base held at its current pose): ½‖diag(5000·1₆) B [Δv, Δω]‖²;
+* the base (a FrameTask on the base held at its current pose): ½‖diag(5000·dt·1₆) B [Δv, Δω]‖²
+  (see "Units of the base weight" below);
 * Tikhonov damping ½·10⁻⁶‖x‖² (pink's ``damping``).
 
 Constraints (x = 0 satisfies all of them while the robot is inside its limits, so the problem
@@ -28,9 +29,27 @@ stays feasible):
   crept outside (the linearization error of a cycle), it asks to come back by up to 2 mm per
   cycle, and if that is infeasible only forbids moving further out. (Relative to the nominal posture
   because the RB-Y1's home torso already leans 0.17 m ahead of the base origin.)
+* accelerations, when the caller passes the previous command u₀ (the controller does; a bare
+  solve does not): |x − dt·u₀| ≤ a_max dt² per variable (``ik.*_acceleration_limit``), i.e.
+  |u − u₀| ≤ a_max dt. The window is clipped into the position/velocity box above, so the box
+  stays non-empty and the safety limits win where the two disagree; should the general rows
+  (torso, wheels) make it infeasible, the solve is repeated with the box alone.
+
+Units of the base weight. The paper's controller (App. D.3) tracks the hands with weights 10⁴,
+"smooths the solution in velocity space" with joint weight 10, and "regularizes the mobile base
+more strongly" with 5000, its penalty on the base's deviation from its current pose over the
+control period. In a QP over velocities u those terms read ‖10⁴(J u − α e/dt)‖², ‖10 u_j‖² (both
+per second) and ‖5000 · dt·B u‖² (the base's displacement in one cycle, metres and radians).
+Multiplying the objective by dt² (same minimizer) gives our displacement form: the velocity-space
+terms keep their numbers and the base's becomes 5000·dt = 50 at 100 Hz. Weighing the base's
+displacement with 5000 directly, as a pink FrameTask on x would, weighs base travel 100×
+(10⁴× in the objective) more, relative to the joints, than the paper meant: in a kinematic test the hands'
+target moved 0.35 m ahead and the base covered 0.001 m of it (the torso leaned 0.13 m
+instead); with 5000·dt the base covers 0.27 m and the torso stays within 6 mm of its
+nominal offset (docs/controller.md). The YAML keeps the paper's 5000.
 
 This reproduces pink's objective exactly on the 22-D subspace (a test compares H and c with
-``pink.build_ik`` on the same tasks); pink itself is not used in the loop because its generic
+``pink.build_ik`` on the same tasks, the base FrameTask with cost 5000·dt); pink itself is not used in the loop because its generic
 assembly over the 34-D tangent space measured p99 up to 1.6 ms here, over the 0.5 ms budget.
 """
 
@@ -120,7 +139,9 @@ class WholeBodyIK:
         posture_w2[:6] = config.torso_posture_weight**2
         posture_w2[6:] = config.arm_posture_weight**2
         self._posture_w2 = posture_w2
-        W_base = np.array([config.base_translation_weight] * 3 + [config.base_rotation_weight] * 3)
+        # The base weights penalize the base's displacement over one cycle in a velocity-space
+        # objective: in this displacement QP they are scaled by dt (module doc, "Units").
+        W_base = dt * np.array([config.base_translation_weight] * 3 + [config.base_rotation_weight] * 3)
         WB = W_base[:, None] * self.B
         H0 = config.damping * np.eye(N_VARS)
         H0[N_BASE:, N_BASE:] += np.diag(config.joint_regularization_weight**2 + posture_w2)
@@ -162,6 +183,21 @@ class WholeBodyIK:
         v_base = np.array([r * self.wheel_v_max.max(), 2.0 * r * self.wheel_v_max.max() / s]) * self.dt
         self.upper[:N_BASE] = 2.0 * v_base if config.base_enabled else 0.0
         self.lower[:N_BASE] = -2.0 * v_base if config.base_enabled else 0.0
+        self._base_upper = self.upper[:N_BASE].copy()
+        self._base_lower = self.lower[:N_BASE].copy()
+        # Acceleration windows: a_max per variable (base v, ω; torso; arms) and a_max dt² in x.
+        self.base_acceleration_limits = np.array(
+            [config.base_linear_acceleration_limit, config.base_yaw_acceleration_limit]
+        )
+        self.joint_acceleration_limits = np.array(
+            [config.torso_acceleration_limit] * 6 + [config.arm_acceleration_limit] * (nj - 6)
+        )
+        self._acc_dt2 = np.concatenate([self.base_acceleration_limits, self.joint_acceleration_limits]) * self.dt**2
+        self._x_prev = np.zeros(N_VARS)
+        self._window = np.zeros(N_VARS)
+        #: The position/velocity box of the last solve (x units), before the acceleration window.
+        self.box_lower = np.zeros(N_VARS)
+        self.box_upper = np.zeros(N_VARS)
         self.torso_limit = np.array([config.torso_base_limit_x_m, config.torso_base_limit_y_m])
         self.ee_poses = [pin.SE3.Identity(), pin.SE3.Identity()]
         self.torso_offset = np.zeros(2)
@@ -199,12 +235,15 @@ class WholeBodyIK:
         target_rotations: np.ndarray,
         feedforward: bool = False,
         restart: bool = True,
+        previous_velocity: np.ndarray | None = None,
     ) -> IKResult:
         """Velocities u (N_VARS,) toward the targets (2,3) / (2,3,3) in the world (odom) frame.
 
         With ``feedforward`` each target's body displacement since the previous call,
         D = log₆(T_t,prev⁻¹ T_t), is fed forward so a moving target is followed without lag
-        (``restart``: no previous target, D = 0). Assumes `forward(q)` was called for this q.
+        (``restart``: no previous target, D = 0). With ``previous_velocity`` (N_VARS,), the
+        command of the previous cycle (zeros after a hold), every variable's change is bounded by
+        its acceleration limit. Assumes `forward(q)` was called for this q.
         Never raises on a numerical failure: the result then has ``ok=False`` and a reason.
         """
         model, data, cfg, dt = self.model, self.data, self.config, self.dt
@@ -256,6 +295,18 @@ class WholeBodyIK:
         np.minimum(lo, self._vdt, out=lo)
         np.minimum(hi, self._vdt, out=hi)
         np.maximum(hi, lo, out=hi)
+        self.upper[:N_BASE] = self._base_upper
+        self.lower[:N_BASE] = self._base_lower
+        box_lo, box_hi = self.box_lower, self.box_upper
+        box_lo[:] = self.lower[:N_VARS]
+        box_hi[:] = self.upper[:N_VARS]
+        if previous_velocity is not None:
+            # |x − x₀| ≤ a_max dt², clipped into the box: lo = clip(x₀ − d, box), hi = clip(x₀ + d, box).
+            np.multiply(previous_velocity, dt, out=self._x_prev)
+            np.subtract(self._x_prev, self._acc_dt2, out=self._window)
+            np.clip(self._window, box_lo, box_hi, out=self.lower[:N_VARS])
+            np.add(self._x_prev, self._acc_dt2, out=self._window)
+            np.clip(self._window, box_lo, box_hi, out=self.upper[:N_VARS])
         # Torso–base displacement rows. The base moves torso and base alike and the arms sit
         # above the torso frame: only the torso joints change the offset.
         base = data.oMf[self.base_frame]
@@ -286,6 +337,14 @@ class WholeBodyIK:
                 # moving further out, which x = 0 satisfies, and solve again.
                 np.maximum(self.upper[N_VARS : N_VARS + 2], 0.0, out=self.upper[N_VARS : N_VARS + 2])
                 np.minimum(self.lower[N_VARS : N_VARS + 2], 0.0, out=self.lower[N_VARS : N_VARS + 2])
+                x, _fval, exitflag, info = daqp.solve(
+                    H, f, self.A, self.upper, self.lower, self.sense,
+                    iter_limit=cfg.qp_iteration_limit, primal_tol=cfg.qp_primal_tolerance,
+                )  # fmt: skip
+            if exitflag == -1 and previous_velocity is not None:
+                # The acceleration window conflicts with the general rows: the box alone.
+                self.lower[:N_VARS] = self.box_lower
+                self.upper[:N_VARS] = self.box_upper
                 x, _fval, exitflag, info = daqp.solve(
                     H, f, self.A, self.upper, self.lower, self.sense,
                     iter_limit=cfg.qp_iteration_limit, primal_tol=cfg.qp_primal_tolerance,

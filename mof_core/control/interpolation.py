@@ -50,3 +50,12 @@ def slerp(Ra: np.ndarray, omega: np.ndarray, s: float, out: np.ndarray | None = 
 def slerp_matrices(Ra: np.ndarray, Rb: np.ndarray, s: float) -> np.ndarray:
     """Convenience form of `slerp` taking both end rotations."""
     return slerp(Ra, pin.log3(Ra.T @ Rb), s)
+
+
+def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """The 4x4 pose at fraction s from ``a`` to ``b``: position by `lerp`, rotation by `slerp`
+    (SE(3) split as R³ × SO(3), as the scheduler interpolates chunk actions)."""
+    out = np.eye(4)
+    out[:3, 3] = lerp(a[:3, 3], b[:3, 3], s)
+    out[:3, :3] = slerp_matrices(a[:3, :3], b[:3, :3], s)
+    return out

@@ -20,8 +20,10 @@ every chunk step is re-expressed as
     rotation column   c_b = ᵒR_bᵀ c_o
     gripper           g   unchanged
 
-(`express_in_frame`). Observations are returned as stored (EE poses in the base frame of their
-own step, base_pose in odometry), exactly what ``policy_node`` hands the policy at run time.
+(`express_in_frame`). Observations are returned as stored (EE poses and object poses
+``objects/<name>`` in the base frame of their own step, base_pose in odometry), exactly what
+``policy_node`` hands the policy at run time; the policy brings older steps into the newest base
+frame itself (`mof_core.frames.express_proprio`).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The episode store: demonstrations in one zarr group, in Diffusion Policy's replay-buffer shape.
 
-Layout on disk (schema version 1, see docs/interfaces.md and DESIGN.md)::
+Layout on disk (schema version 2, see docs/interfaces.md and DESIGN.md)::
 
     <path>/                      zarr group, attributes below
       data/action      (N, D)       float32  canonical ActionLayout channels, absolute targets
@@ -10,6 +10,8 @@ Layout on disk (schema version 1, see docs/interfaces.md and DESIGN.md)::
       data/gripper     (N, g)       float32
       data/base_pose   (N, 4, 4)    float32  base pose in the odometry frame
       data/joint_pos   (N, n)       float32
+      data/objects/<name> (N, 4, 4) float32  pose of task object <name> in the base frame of
+                                             the same step (like ee_left): ᵇT_obj = (ᵒT_b)⁻¹ ᵒT_obj
       data/images/<camera> (N, H, W, 3) uint8, chunked per frame
       meta/episode_ends (E,)        int64    cumulative episode lengths
 
@@ -17,16 +19,28 @@ All episodes are concatenated along time; episode i covers rows
 ``[episode_ends[i-1], episode_ends[i])`` (with ``episode_ends[-1] := 0``).
 
 Attributes: ``schema_version``, ``layout`` (name + channel names), ``action_dim``,
-``action_dt``, ``cameras``, ``image_size``, ``robot_model``, ``task``, ``episode_seeds``,
-``episode_success``.
+``action_dt``, ``cameras``, ``image_size``, ``objects`` (the object names, in order),
+``robot_model``, ``task``, ``episode_seeds``, ``episode_success``.
+
+Versions: 1 had no object poses; 2 adds ``data/objects/<name>`` and the ``objects`` attribute. A
+store of another version is refused with a message naming both versions (regenerate it with
+``mof demos``).
 
 Every episode is validated completely before anything is written, so a bad episode raises a
 ``ValueError`` naming the offending key and leaves the store unchanged.
+
+Crash safety: an episode is committed by its entry in ``meta/episode_ends``, written last (data
+rows first, then the seed/success attributes, then the end). Each zarr file is replaced
+atomically, so a process that dies mid-append leaves at most rows (and attribute entries) past
+the last committed episode, or a trailing end still at the fill value 0. Opening compares the
+row counts with ``episode_ends``: uncommitted rows are ignored with a warning (mode ``"r"``) or
+dropped with a warning (mode ``"a"``); fewer rows than committed is damage and is refused.
 """
 
 from __future__ import annotations
 
 import shutil
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, cast
@@ -34,13 +48,16 @@ from typing import Any, cast
 import numpy as np
 import zarr
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: what each schema version added (for the refusal message of an older store).
+SCHEMA_CHANGES: dict[int, str] = {2: "object poses data/objects/<name> (N, 4, 4) in the base frame of each step"}
 
 #: Low-dimensional keys every episode carries, with their trailing shapes (None: free, fixed by
 #: the first episode).
 POSE_KEYS: tuple[str, ...] = ("ee_left", "ee_right", "base_pose")
 LOWDIM_KEYS: tuple[str, ...] = ("action", "ee_left", "ee_right", "gripper", "base_pose", "joint_pos")
 IMAGE_PREFIX = "images/"
+OBJECT_PREFIX = "objects/"
 
 #: Rows per chunk of the low-dimensional arrays (images are chunked per frame).
 _LOWDIM_CHUNK_ROWS = 4096
@@ -100,7 +117,7 @@ def _check_se3(name: str, poses: np.ndarray) -> None:
 
 
 class EpisodeStore:
-    """Demonstrations in a zarr group (schema version 1). Use ``create`` or ``open``."""
+    """Demonstrations in a zarr group (schema version 2). Use ``create`` or ``open``."""
 
     def __init__(self, group: zarr.Group, path: Path, writable: bool) -> None:
         self._group = group
@@ -108,6 +125,7 @@ class EpisodeStore:
         self.writable = writable
         self._layout: Any | None = None
         self._validate_attrs()
+        self._n_episodes = self._committed_episodes()
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -121,11 +139,13 @@ class EpisodeStore:
         robot_model: str = "rby1a",
         task: str = "",
         overwrite: bool = False,
+        objects: Sequence[str] = (),
     ) -> EpisodeStore:
         """A new, empty store at ``path``.
 
-        ``cameras=()`` gives a low-dimensional store (no images). An existing path is refused
-        unless ``overwrite=True`` (then it is deleted first).
+        ``cameras=()`` gives a low-dimensional store (no images). ``objects`` names the task
+        objects whose poses every episode carries as ``objects/<name>`` (base frame of each
+        step). An existing path is refused unless ``overwrite=True`` (then it is deleted first).
         """
         path = Path(path)
         names = layout_channel_names(layout)
@@ -135,6 +155,12 @@ class EpisodeStore:
         for cam in cameras:
             if not cam or "/" in cam:
                 raise ValueError(f"camera name {cam!r} must be non-empty and contain no '/'")
+        objects = tuple(str(o) for o in objects)
+        if len(set(objects)) != len(objects):
+            raise ValueError(f"objects must be distinct, got {list(objects)}")
+        for name in objects:
+            if not name or "/" in name:
+                raise ValueError(f"object name {name!r} must be non-empty and contain no '/'")
         if len(image_size) != 2 or min(int(s) for s in image_size) <= 0:
             raise ValueError(f"image_size must be (H, W) with positive sizes, got {image_size}")
         if not np.isfinite(action_dt) or action_dt <= 0:
@@ -155,6 +181,7 @@ class EpisodeStore:
                 "action_dt": float(action_dt),
                 "cameras": list(cameras),
                 "image_size": [int(image_size[0]), int(image_size[1])],
+                "objects": list(objects),
                 "robot_model": str(robot_model),
                 "task": str(task),
                 "episode_seeds": [],
@@ -188,14 +215,71 @@ class EpisodeStore:
         attrs = dict(self._group.attrs)
         version = attrs.get("schema_version")
         if version != SCHEMA_VERSION:
+            if isinstance(version, int) and not isinstance(version, bool) and version < SCHEMA_VERSION:
+                added = "; ".join(f"version {v} adds {SCHEMA_CHANGES[v]}" for v in range(version + 1, SCHEMA_VERSION + 1)
+                                  if v in SCHEMA_CHANGES)
+                raise ValueError(
+                    f"episode store {self.path} has schema version {version}, this code reads version {SCHEMA_VERSION} "
+                    f"({added}): regenerate it with `mof demos`"
+                )
             raise ValueError(
                 f"episode store {self.path}: unknown schema version {version!r} (this code reads version {SCHEMA_VERSION})"
             )
-        for key in ("layout", "action_dim", "action_dt", "cameras", "image_size", "episode_seeds", "episode_success"):
+        for key in ("layout", "action_dim", "action_dt", "cameras", "image_size", "objects", "episode_seeds",
+                    "episode_success"):
             if key not in attrs:
                 raise ValueError(f"episode store {self.path}: attribute {key!r} is missing")
         if "meta/episode_ends" not in self._group:
             raise ValueError(f"episode store {self.path}: meta/episode_ends is missing")
+
+    def _committed_episodes(self) -> int:
+        """Episodes whose ``episode_ends`` entry was written; warns about (mode "a": drops) the rest.
+
+        The committed prefix of ``episode_ends`` is strictly increasing and positive (a torn
+        append leaves one trailing 0). Every data array must hold at least ``ends[n-1]`` rows;
+        rows past it, attribute entries past ``n`` and a torn trailing end are uncommitted.
+        """
+        ends_array = cast(zarr.Array, self._group["meta/episode_ends"])
+        ends = np.asarray(ends_array[:], dtype=np.int64)
+        n = 0
+        while n < ends.shape[0] and ends[n] > (ends[n - 1] if n else 0):
+            n += 1
+        if n < ends.shape[0] - 1:
+            raise ValueError(f"episode store {self.path}: meta/episode_ends is not increasing at episode {n} "
+                             f"({ends[: n + 2].tolist()}...): the store is damaged")
+        steps = int(ends[n - 1]) if n else 0
+        data = cast(zarr.Group, self._group["data"])
+        present = [k for k in self.keys if k in data]
+        if n and len(present) < len(self.keys):
+            missing = sorted(set(self.keys) - set(present))
+            raise ValueError(f"episode store {self.path}: arrays {missing} are missing but episode_ends commits "
+                             f"{steps} rows: the store is damaged")
+        extra = 0
+        for key in present:
+            rows = int(cast(zarr.Array, data[key]).shape[0])
+            if rows < steps:
+                raise ValueError(f"episode store {self.path}: data/{key} has {rows} rows but episode_ends commits "
+                                 f"{steps}: the store is damaged")
+            extra = max(extra, rows - steps)
+        attrs: dict[str, Any] = dict(self._group.attrs)
+        for key in ("episode_seeds", "episode_success"):
+            if len(attrs[key]) < n:
+                raise ValueError(f"episode store {self.path}: attribute {key!r} has {len(attrs[key])} entries for "
+                                 f"{n} committed episodes: the store is damaged")
+        if extra == 0 and n == ends.shape[0] and all(len(attrs[k]) == n for k in ("episode_seeds", "episode_success")):
+            return n
+        what = f"{extra} uncommitted rows after episode {n - 1} (an append that did not finish)"
+        if not self.writable:
+            warnings.warn(f"episode store {self.path}: {what} are ignored; opening it with mode='a' drops them",
+                          stacklevel=4)
+            return n
+        warnings.warn(f"episode store {self.path}: dropping {what}", stacklevel=4)
+        for key in present:
+            array = cast(zarr.Array, data[key])
+            array.resize((steps, *array.shape[1:]))
+        self._group.attrs.update({k: list(attrs[k])[:n] for k in ("episode_seeds", "episode_success")})
+        ends_array.resize((n,))
+        return n
 
     # ------------------------------------------------------------------ properties
     @property
@@ -217,35 +301,40 @@ class EpisodeStore:
         return tuple(self.attrs["cameras"])
 
     @property
+    def objects(self) -> tuple[str, ...]:
+        """Names of the task objects whose poses the store holds (``objects/<name>``)."""
+        return tuple(self.attrs["objects"])
+
+    @property
     def action_dt(self) -> float:
         return float(self.attrs["action_dt"])
 
     @property
     def episode_ends(self) -> np.ndarray:
-        """Cumulative episode lengths, (E,) int64."""
-        return np.asarray(cast(zarr.Array, self._group["meta/episode_ends"])[:], dtype=np.int64)
+        """Cumulative episode lengths, (E,) int64 (committed episodes only)."""
+        return np.asarray(cast(zarr.Array, self._group["meta/episode_ends"])[: self._n_episodes], dtype=np.int64)
 
     @property
     def n_episodes(self) -> int:
-        return int(cast(zarr.Array, self._group["meta/episode_ends"]).shape[0])
+        return self._n_episodes
 
     @property
     def n_steps(self) -> int:
         ends = cast(zarr.Array, self._group["meta/episode_ends"])
-        return int(cast(np.int64, ends[-1])) if ends.shape[0] else 0
+        return int(cast(np.int64, ends[self._n_episodes - 1])) if self._n_episodes else 0
 
     @property
     def episode_seeds(self) -> list[int]:
-        return list(self.attrs["episode_seeds"])
+        return list(self.attrs["episode_seeds"])[: self._n_episodes]
 
     @property
     def episode_success(self) -> list[bool]:
-        return list(self.attrs["episode_success"])
+        return list(self.attrs["episode_success"])[: self._n_episodes]
 
     @property
     def keys(self) -> tuple[str, ...]:
-        """The data keys of every episode: the low-dim keys, then ``images/<camera>``."""
-        return LOWDIM_KEYS + tuple(IMAGE_PREFIX + c for c in self.cameras)
+        """The data keys of every episode: the low-dim keys, ``objects/<name>``, then ``images/<camera>``."""
+        return LOWDIM_KEYS + tuple(OBJECT_PREFIX + o for o in self.objects) + tuple(IMAGE_PREFIX + c for c in self.cameras)
 
     def episode_slice(self, i: int) -> slice:
         """Rows of episode ``i`` in every ``data/`` array."""
@@ -309,7 +398,7 @@ class EpisodeStore:
                     raise ValueError(
                         f"episode key 'action' has shape {value.shape}, expected (T, {self.attrs['action_dim']}) for the store's layout"
                     )
-            elif key in POSE_KEYS:
+            elif key in POSE_KEYS or key.startswith(OBJECT_PREFIX):
                 if value.shape[1:] != (4, 4):
                     raise ValueError(f"episode key {key!r} has shape {value.shape}, expected (T, 4, 4)")
                 _check_se3(key, value)
@@ -341,12 +430,14 @@ class EpisodeStore:
                 )
             cast(zarr.Array, data[key]).append(value, axis=0)
         length = next(iter(arrays.values())).shape[0]
-        ends = cast(zarr.Array, self._group["meta/episode_ends"])
-        ends.append(np.array([self.n_steps + length], dtype=np.int64))
         seeds = [*self.episode_seeds, None if seed is None else int(seed)]
         flags = [*self.episode_success, bool(success)]
         self._group.attrs.update({"episode_seeds": seeds, "episode_success": flags})
-        return self.n_episodes - 1
+        # the commit: an episode exists once its end is written (see the module docstring)
+        ends = cast(zarr.Array, self._group["meta/episode_ends"])
+        ends.append(np.array([self.n_steps + length], dtype=np.int64))
+        self._n_episodes += 1
+        return self._n_episodes - 1
 
     def __repr__(self) -> str:
         return (

@@ -21,14 +21,24 @@ for the skinny inference case, ``torch.baddbmm`` otherwise):
 
 Activations use the layout (E, B, T, C) (channels last), so each product's output is the next
 layer's input. The per-expert loop (`loop_unet`) is the reference; the stacked executors equal
-it to float round-off (tests: ≤ 1e-4 in fp32). Under ``torch.no_grad`` / inference mode the
-stacked weights are cached and rebuilt when any expert parameter changes (tracked by the
-tensors' version counters, which in-place optimizer steps and ``load_state_dict`` bump); with
-gradients enabled they are stacked afresh each call, so gradients flow to every expert's own
-parameters.
+it to float round-off (tests: ≤ 1e-4 in fp32).
 
-`VmapExperts` is the generic path for any same-architecture module: ``torch.func.vmap`` over
-``functional_call`` with the stacked parameters.
+One copy of the weights. Without autograd (inference) the stacked tensors *are* the weights:
+the first build allocates one (E, …) tensor per layer (per group of concatenated layers for
+the FiLM / adaLN tables), copies the experts' parameters in and rebinds every expert
+parameter's ``.data`` to its view (``S[e]``, a row slice of a concatenation, or a permuted view
+for the transposed convolution, stored as (E, O, 4, C)). The per-expert modules, the optimizer,
+``state_dict`` / ``load_state_dict`` and checkpoints keep working on the same memory (in-place
+updates are seen by both); a later build finds the views already in place and copies nothing.
+Anything that replaces a parameter's storage (``.to(device)``, ``load_state_dict(assign=True)``)
+changes its address, which the cache key notices: the next build stacks again. With gradients
+enabled the stacked tensors are ``torch.stack`` of the parameters (differentiable, a fresh copy
+per call), so gradients flow to every expert's own parameters.
+
+bf16 (`StackedUnet1D.bind(torch.bfloat16)`): the stacked weights are stored in bf16 (the
+experts' parameters then are bf16 views too); each product rounds its fp32 input to bf16 and
+returns fp32 (`skinny_gemm.batched_linear`), so activations, normalisations and the FiLM
+arithmetic between products stay fp32.
 """
 
 from __future__ import annotations
@@ -36,12 +46,11 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from typing import Any, TypedDict, cast
+from typing import Any, Generic, TypedDict, TypeVar, cast
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.func import functional_call, vmap
 
 from mof_core.models.dit import DiTBlock, DiTDenoiser
 from mof_core.models.skinny_gemm import batched_linear
@@ -54,8 +63,15 @@ def loop_unet(
     """Reference: run each expert on its own input. sample (E, B, T, D), global_cond (E, B, G)."""
     if sample.shape[0] != len(experts):
         raise ValueError(f"sample has {sample.shape[0]} expert rows for {len(experts)} experts")
-    outs = [m(sample[e], timestep, None if global_cond is None else global_cond[e]) for e, m in enumerate(experts)]
-    return torch.stack(outs)
+    dtype = next(experts[0].parameters()).dtype
+    if dtype == sample.dtype:
+        outs = [m(sample[e], timestep, None if global_cond is None else global_cond[e]) for e, m in enumerate(experts)]
+        return torch.stack(outs)
+    # low-precision experts (bf16 inference, the naive reference path): autocast runs their
+    # products in the weights' dtype; the result comes back in the state's dtype
+    with torch.autocast(sample.device.type, dtype=dtype):
+        outs = [m(sample[e], timestep, None if global_cond is None else global_cond[e]) for e, m in enumerate(experts)]
+    return torch.stack(outs).to(sample.dtype)
 
 
 def _check_same_architecture(experts: Sequence[nn.Module]) -> None:
@@ -76,16 +92,111 @@ def timesteps_per_sample(timestep: torch.Tensor | int, batch: int) -> torch.Tens
         raise ValueError(f"timestep must be a scalar or have one entry per sample ({batch}), got {k.numel()}")
     return k
 
+def _contiguous_strides(shape: Sequence[int]) -> tuple[int, ...]:
+    strides, acc = [], 1
+    for n in reversed(shape):
+        strides.append(acc)
+        acc *= max(n, 1)
+    return tuple(reversed(strides))
+
+
+def _inverse(perm: tuple[int, ...]) -> tuple[int, ...]:
+    return tuple(sorted(range(len(perm)), key=lambda i: perm[i]))
+
+
+class _Source:
+    """Where a build takes its (E, …) stacked tensors from (see the module docstring).
+
+    ``alias``: the stacked tensor is the storage and the experts' parameters are rebound to views
+    of it (no autograd; ``dtype`` converts on the way); otherwise ``torch.stack`` / ``torch.cat``
+    of the parameters (differentiable). ``cat(per_expert, to_stored)``: expert e's parameters
+    p_{e,j}, each permuted by ``to_stored`` to (F_j, …), concatenated along their first axis →
+    (E, Σ F_j, …). ``tensors`` lists every stacked tensor built (for the memory accounting).
+
+    Experts built on the ``meta`` device (a loader that fills the weights afterwards, so the
+    weights are never allocated twice) get their stacked tensors allocated uninitialised on
+    ``device`` and new Parameter objects that view into them (``owners`` finds where each lives)."""
+
+    def __init__(self, alias: bool, dtype: torch.dtype | None = None, device: torch.device | str = "cpu",
+                 owners: dict[int, tuple[nn.Module, str]] | None = None) -> None:
+        self.alias = alias
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self.owners = owners or {}
+        self.tensors: list[torch.Tensor] = []
+
+    def stack(self, params: Sequence[torch.Tensor], to_stored: tuple[int, ...] | None = None) -> torch.Tensor:
+        return self.cat([[p] for p in params], to_stored)
+
+    def cat(self, per_expert: Sequence[Sequence[torch.Tensor]], to_stored: tuple[int, ...] | None = None) -> torch.Tensor:
+        perm = to_stored or tuple(range(per_expert[0][0].ndim))
+        if not self.alias:
+            rows = [torch.cat([p.permute(perm) for p in ps]) if len(ps) > 1 else ps[0].permute(perm) for ps in per_expert]
+            return torch.stack(rows)
+        out = self._existing(per_expert, perm)
+        if out is None:
+            out = self._bind(per_expert, perm)
+        self.tensors.append(out)
+        return out
+
+    def _layout(self, per_expert: Sequence[Sequence[torch.Tensor]], perm: tuple[int, ...]) -> tuple[tuple[int, ...], list[int]]:
+        stored = [p.permute(perm).shape for p in per_expert[0]]
+        sizes = [sh[0] for sh in stored]
+        return (len(per_expert), sum(sizes), *stored[0][1:]), sizes
+
+    def _existing(self, per_expert: Sequence[Sequence[torch.Tensor]], perm: tuple[int, ...]) -> torch.Tensor | None:
+        """The stacked tensor the parameters already view into in this layout, or None."""
+        p0 = per_expert[0][0].detach()
+        dtype = self.dtype or p0.dtype
+        q = p0.permute(perm)
+        if p0.dtype != dtype or p0.device.type == "meta" or not q.is_contiguous():
+            return None
+        shape, sizes = self._layout(per_expert, perm)
+        try:
+            stacked = torch.as_strided(q, shape, _contiguous_strides(shape), q.storage_offset())
+        except RuntimeError:  # beyond the storage: not stacked
+            return None
+        base, inv = stacked.untyped_storage().data_ptr(), _inverse(perm)
+        for e, ps in enumerate(per_expert):
+            off = 0
+            for p, n in zip(ps, sizes):
+                v = stacked[e, off : off + n].permute(inv)
+                if (p.untyped_storage().data_ptr() != base or p.data_ptr() != v.data_ptr() or p.stride() != v.stride()
+                        or p.shape != v.shape or p.dtype != dtype):
+                    return None
+                off += n
+        return stacked
+
+    def _bind(self, per_expert: Sequence[Sequence[torch.Tensor]], perm: tuple[int, ...]) -> torch.Tensor:
+        """Allocate the stacked tensor, copy the parameters in, rebind them to its views."""
+        p0 = per_expert[0][0]
+        shape, sizes = self._layout(per_expert, perm)
+        stacked = torch.empty(shape, dtype=self.dtype or p0.dtype, device=self.device if p0.is_meta else p0.device)
+        inv = _inverse(perm)
+        for e, ps in enumerate(per_expert):
+            off = 0
+            for p, n in zip(ps, sizes):
+                block = stacked[e, off : off + n]
+                if p.is_meta:  # nothing to copy; a meta tensor cannot take real data: a new Parameter
+                    module, name = self.owners[id(p)]
+                    module._parameters[name] = nn.Parameter(block.permute(inv), requires_grad=p.requires_grad)
+                else:
+                    block.copy_(p.detach().permute(perm))
+                    p.data = block.permute(inv)  # the parameter object (optimizer, state_dict) stays
+                off += n
+        return stacked
+
+
 class _Conv:
     """Stacked Conv1d weights as a linear map of im2col patches: W (E, O, C·κ), b (E, O)."""
 
-    def __init__(self, convs: Sequence[nn.Conv1d]) -> None:
+    def __init__(self, convs: Sequence[nn.Conv1d], src: _Source) -> None:
         c0 = convs[0]
         # the U-Net's convolutions all have numeric padding (a tuple; never 'same'/'valid')
         self.kernel, self.stride, self.padding = c0.kernel_size[0], c0.stride[0], cast(int, c0.padding[0])
-        w = torch.stack([c.weight for c in convs])
-        self.weight = w.reshape(w.shape[0], w.shape[1], -1).contiguous()
-        self.bias = torch.stack([c.bias for c in convs])  # type: ignore[misc]
+        w = src.stack([c.weight for c in convs])  # (E, O, C, κ)
+        self.weight = w.reshape(w.shape[0], w.shape[1], -1)  # a view when aliased (contiguous)
+        self.bias = src.stack([c.bias for c in convs])  # type: ignore[misc]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """x (E, B, T, C) → (E, B, T', O)."""
@@ -104,14 +215,15 @@ class _Conv:
 class _ConvTranspose:
     """Stacked ConvTranspose1d(C, O, 4, 2, 1): W (E, O·4, C) then the overlap-add."""
 
-    def __init__(self, convs: Sequence[nn.ConvTranspose1d]) -> None:
+    def __init__(self, convs: Sequence[nn.ConvTranspose1d], src: _Source) -> None:
         c0 = convs[0]
         if (c0.kernel_size[0], c0.stride[0], c0.padding[0], c0.output_padding[0]) != (4, 2, 1, 0):
             raise ValueError("stacked ConvTranspose1d supports kernel 4, stride 2, padding 1 only")
-        w = torch.stack([c.weight for c in convs])  # (E, C_in, O, 4)
-        self.out = w.shape[2]
-        self.weight = w.permute(0, 2, 3, 1).reshape(w.shape[0], self.out * 4, w.shape[1]).contiguous()
-        self.bias = torch.stack([c.bias for c in convs])[:, None, None, :]  # type: ignore[misc]
+        # stored as (E, O, 4, C_in): the parameter (C_in, O, 4) is a permuted view of its row
+        w = src.stack([c.weight for c in convs], to_stored=(1, 2, 0))
+        self.out = w.shape[1]
+        self.weight = w.reshape(w.shape[0], self.out * 4, w.shape[3])
+        self.bias = src.stack([c.bias for c in convs])[:, None, None, :]  # type: ignore[misc]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """x (E, B, T, C) → (E, B, 2T, O)."""
@@ -125,10 +237,10 @@ class _ConvTranspose:
 class _GroupNorm:
     """Stacked GroupNorm over (E, B, T, C): statistics per (e, b, group) over (T, C/G)."""
 
-    def __init__(self, norms: Sequence[nn.GroupNorm]) -> None:
+    def __init__(self, norms: Sequence[nn.GroupNorm], src: _Source) -> None:
         self.groups, self.eps = norms[0].num_groups, norms[0].eps
-        self.weight = torch.stack([n.weight for n in norms])[:, None, None, :]
-        self.bias = torch.stack([n.bias for n in norms])[:, None, None, :]
+        self.weight = src.stack([n.weight for n in norms])[:, None, None, :]
+        self.bias = src.stack([n.bias for n in norms])[:, None, None, :]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         e, b, t, c = x.shape
@@ -139,23 +251,23 @@ class _GroupNorm:
 
 
 class _ConvBlock:
-    def __init__(self, blocks: Sequence[Conv1dBlock]) -> None:
-        self.conv = _Conv([b.block[0] for b in blocks])  # type: ignore[misc]
-        self.norm = _GroupNorm([b.block[1] for b in blocks])  # type: ignore[misc]
+    def __init__(self, blocks: Sequence[Conv1dBlock], src: _Source) -> None:
+        self.conv = _Conv([b.block[0] for b in blocks], src)  # type: ignore[misc]
+        self.norm = _GroupNorm([b.block[1] for b in blocks], src)  # type: ignore[misc]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         return F.mish(self.norm(self.conv(x)))
 
 
 class _ResBlock:
-    def __init__(self, blocks: Sequence[ConditionalResidualBlock1D], film_offset: int) -> None:
-        self.block0 = _ConvBlock([b.blocks[0] for b in blocks])  # type: ignore[misc]
-        self.block1 = _ConvBlock([b.blocks[1] for b in blocks])  # type: ignore[misc]
+    def __init__(self, blocks: Sequence[ConditionalResidualBlock1D], film_offset: int, src: _Source) -> None:
+        self.block0 = _ConvBlock([b.blocks[0] for b in blocks], src)  # type: ignore[misc]
+        self.block1 = _ConvBlock([b.blocks[1] for b in blocks], src)  # type: ignore[misc]
         self.out_channels = blocks[0].out_channels
         self.scale = blocks[0].cond_predict_scale
         self.film_width = self.out_channels * (2 if self.scale else 1)
         self.film_offset = film_offset
-        self.residual = _Conv([b.residual_conv for b in blocks]) if isinstance(blocks[0].residual_conv, nn.Conv1d) else None  # type: ignore[misc]
+        self.residual = _Conv([b.residual_conv for b in blocks], src) if isinstance(blocks[0].residual_conv, nn.Conv1d) else None  # type: ignore[misc]
 
     def __call__(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         """x (E, B, T, C); film (E, B, F_total) FiLM table of this step (this block reads its columns)."""
@@ -185,7 +297,65 @@ class _UnetWeights(TypedDict):
     final_conv: _Conv
 
 
-class StackedUnet1D:
+_Expert = TypeVar("_Expert", bound=nn.Module)
+
+
+class _StackedExperts(Generic[_Expert]):
+    """The cache and the one-copy binding shared by `StackedUnet1D` and `StackedDiT`."""
+
+    def __init__(self, experts: Sequence[_Expert], dtype: torch.dtype | None = None) -> None:
+        _check_same_architecture(experts)
+        self.experts: list[_Expert] = list(experts)
+        #: the stored dtype of the stacked weights (None: the parameters' own)
+        self.dtype = dtype
+        self._cache_key: tuple[tuple[int, torch.dtype], ...] | None = None
+        self._weights: Any = None
+        self._stacked: list[torch.Tensor] = []
+
+    def __deepcopy__(self, memo: dict[int, object]) -> Any:
+        # a copied policy (EMA) gets an executor over its own copied experts, without the cache
+        return type(self)([copy.deepcopy(m, memo) for m in self.experts], self.dtype)
+
+    @property
+    def n_experts(self) -> int:
+        return len(self.experts)
+
+    def _param_key(self) -> tuple[tuple[int, torch.dtype], ...]:
+        # aliased storage: in-place updates are seen without a rebuild; only a replaced storage
+        # (new address) or dtype needs one
+        return tuple((p.data_ptr(), p.dtype) for m in self.experts for p in m.parameters())
+
+    def _build(self, src: _Source) -> Any:
+        raise NotImplementedError
+
+    def _cached(self, device: torch.device | str = "cpu") -> Any:
+        if torch.is_grad_enabled():
+            return self._build(_Source(alias=False))
+        key = self._param_key()
+        if self._weights is None or key != self._cache_key:
+            self._weights, self._stacked = None, []  # drop the old stacked tensors before building
+            owners = {id(p): (mod, name) for m in self.experts for mod in m.modules()
+                      for name, p in mod._parameters.items() if p is not None and p.is_meta}
+            src = _Source(alias=True, dtype=self.dtype, device=device, owners=owners)
+            self._weights = self._build(src)
+            self._stacked = src.tensors
+            self._cache_key = self._param_key()
+        return self._weights
+
+    def bind(self, dtype: torch.dtype | None = None, device: torch.device | str = "cpu") -> None:
+        """Make the stacked tensors the experts' storage now, stored in `dtype` (None: keep).
+        Experts on the meta device get uninitialised storage on `device` (fill it afterwards)."""
+        self.dtype = dtype
+        with torch.no_grad():
+            self._weights, self._cache_key = None, None
+            self._cached(device)
+
+    def stacked_bytes(self) -> int:
+        """Bytes of the stacked tensors (after a build without autograd): the experts' weights."""
+        return sum(t.numel() * t.element_size() for t in self._stacked)
+
+
+class StackedUnet1D(_StackedExperts[ConditionalUnet1D]):
     """E `ConditionalUnet1D` experts of one architecture, evaluated as one batched computation.
 
     ``film_table(timesteps, global_cond)`` precomputes the FiLM parameters of every block for a
@@ -193,61 +363,39 @@ class StackedUnet1D:
     the table's column for that step. ``__call__(sample, timestep, global_cond)`` does both.
     """
 
-    def __init__(self, experts: Sequence[ConditionalUnet1D]) -> None:
-        _check_same_architecture(experts)
-        self.experts = list(experts)
-        self._cache_key: tuple[tuple[int, int], ...] | None = None
-        self._weights: _UnetWeights | None = None
-
-    def __deepcopy__(self, memo: dict[int, object]) -> StackedUnet1D:
-        # a copied policy (EMA) gets an executor over its own copied experts, without the cache
-        return StackedUnet1D([copy.deepcopy(m, memo) for m in self.experts])
+    def __init__(self, experts: Sequence[ConditionalUnet1D], dtype: torch.dtype | None = None) -> None:
+        super().__init__(experts, dtype)
 
     # ------------------------------------------------------------------ weights
-    def _param_key(self) -> tuple[tuple[int, int], ...]:
-        return tuple((p._version, p.data_ptr()) for m in self.experts for p in m.parameters())
-
-    def _build(self) -> _UnetWeights:
+    def _build(self, src: _Source) -> _UnetWeights:
         ex = self.experts
         u0 = ex[0]
         blocks_per_expert = [m.residual_blocks() for m in ex]
         res: list[_ResBlock] = []
         offset = 0
-        film_w, film_b = [], []
         for j in range(len(blocks_per_expert[0])):
-            blocks = [bpe[j] for bpe in blocks_per_expert]
-            res.append(_ResBlock(blocks, offset))
+            res.append(_ResBlock([bpe[j] for bpe in blocks_per_expert], offset, src))
             offset += res[-1].film_width
-            film_w.append(torch.stack([cast(nn.Linear, b.cond_encoder[1]).weight for b in blocks]))
-            film_b.append(torch.stack([cast(nn.Linear, b.cond_encoder[1]).bias for b in blocks]))
+        film = [[cast(nn.Linear, b.cond_encoder[1]) for b in bpe] for bpe in blocks_per_expert]
         enc = [m.diffusion_step_encoder for m in ex]
         return {
             "res": res,
-            "film_w": torch.cat(film_w, dim=1),  # (E, F_total, cond_dim)
-            "film_b": torch.cat(film_b, dim=1),  # (E, F_total)
-            "step_w1": torch.stack([cast(nn.Linear, s[1]).weight for s in enc]),
-            "step_b1": torch.stack([cast(nn.Linear, s[1]).bias for s in enc]),
-            "step_w2": torch.stack([cast(nn.Linear, s[3]).weight for s in enc]),
-            "step_b2": torch.stack([cast(nn.Linear, s[3]).bias for s in enc]),
-            "down": [_Conv([m.down_modules[i][2].conv for m in ex]) for i in range(len(u0.down_modules) - 1)],  # type: ignore[index]
-            "up": [_ConvTranspose([m.up_modules[i][2].conv for m in ex]) for i in range(len(u0.up_modules))],  # type: ignore[index]
-            "final_block": _ConvBlock([m.final_conv[0] for m in ex]),  # type: ignore[misc]
-            "final_conv": _Conv([m.final_conv[1] for m in ex]),  # type: ignore[misc]
+            "film_w": src.cat([[lin.weight for lin in fe] for fe in film]),  # (E, F_total, cond_dim)
+            "film_b": src.cat([[lin.bias for lin in fe] for fe in film]),  # (E, F_total)
+            "step_w1": src.stack([cast(nn.Linear, s[1]).weight for s in enc]),
+            "step_b1": src.stack([cast(nn.Linear, s[1]).bias for s in enc]),
+            "step_w2": src.stack([cast(nn.Linear, s[3]).weight for s in enc]),
+            "step_b2": src.stack([cast(nn.Linear, s[3]).bias for s in enc]),
+            "down": [_Conv([m.down_modules[i][2].conv for m in ex], src) for i in range(len(u0.down_modules) - 1)],  # type: ignore[index]
+            "up": [_ConvTranspose([m.up_modules[i][2].conv for m in ex], src) for i in range(len(u0.up_modules))],  # type: ignore[index]
+            "final_block": _ConvBlock([m.final_conv[0] for m in ex], src),  # type: ignore[misc]
+            "final_conv": _Conv([m.final_conv[1] for m in ex], src),  # type: ignore[misc]
         }
 
     def weights(self) -> _UnetWeights:
-        if torch.is_grad_enabled():
-            self._weights, self._cache_key = None, None
-            return self._build()
-        key = self._param_key()
-        if self._weights is None or key != self._cache_key:
-            self._weights, self._cache_key = self._build(), key
-        return self._weights
+        return cast(_UnetWeights, self._cached())
 
     # ------------------------------------------------------------------ computation
-    @property
-    def n_experts(self) -> int:
-        return len(self.experts)
 
     def _step_embeddings(self, timesteps: torch.Tensor) -> torch.Tensor:
         """(N,) steps → (E, N, E_k) every expert's step embedding."""
@@ -323,7 +471,7 @@ class StackedUnet1D:
         return self.forward(sample, self.film_per_sample(timesteps_per_sample(timestep, sample.shape[1]), global_cond))
 
 
-class StackedDiT:
+class StackedDiT(_StackedExperts[DiTDenoiser]):
     """E `DiTDenoiser` experts of one architecture as one batched computation.
 
     The adaLN modulations of every block depend on the step only through c = e_k + W_c o, so
@@ -333,25 +481,15 @@ class StackedDiT:
     as one batched product over (expert, sample, head).
     """
 
-    def __init__(self, experts: Sequence[DiTDenoiser]) -> None:
-        _check_same_architecture(experts)
-        self.experts = list(experts)
-        self._cache_key: tuple[tuple[int, int], ...] | None = None
-        self._weights: dict[str, Any] | None = None
+    def __init__(self, experts: Sequence[DiTDenoiser], dtype: torch.dtype | None = None) -> None:
+        super().__init__(experts, dtype)
 
-    def __deepcopy__(self, memo: dict[int, object]) -> StackedDiT:
-        return StackedDiT([copy.deepcopy(m, memo) for m in self.experts])
-
-    @property
-    def n_experts(self) -> int:
-        return len(self.experts)
-
-    def _build(self) -> dict[str, Any]:
+    def _build(self, src: _Source) -> dict[str, Any]:
         ex = self.experts
 
         def lin(get: Any) -> tuple[torch.Tensor, torch.Tensor]:
             mods = [get(m) for m in ex]
-            return torch.stack([m.weight for m in mods]), torch.stack([m.bias for m in mods])
+            return src.stack([m.weight for m in mods]), src.stack([m.bias for m in mods])
 
         def ada(m: DiTDenoiser, i: int) -> nn.Linear:
             """Block i's adaLN modulation Linear."""
@@ -361,15 +499,14 @@ class StackedDiT:
             return cast(nn.Linear, m.final_modulation[1])
 
         n_layers = len(ex[0].blocks)
-        mod_w = torch.cat([torch.stack([ada(m, i).weight for m in ex]) for i in range(n_layers)]
-                          + [torch.stack([final(m).weight for m in ex])], dim=1)
-        mod_b = torch.cat([torch.stack([ada(m, i).bias for m in ex]) for i in range(n_layers)]
-                          + [torch.stack([final(m).bias for m in ex])], dim=1)
+        mods = [[ada(m, i) for i in range(n_layers)] + [final(m)] for m in ex]
+        mod_w = src.cat([[lin.weight for lin in ms] for ms in mods])
+        mod_b = src.cat([[lin.bias for lin in ms] for ms in mods])
         return {
             "step1": lin(lambda m: m.step_encoder[1]), "step2": lin(lambda m: m.step_encoder[3]),
             "cond": lin(lambda m: m.cond_proj) if ex[0].cond_proj is not None else None,
             "mod": (mod_w, mod_b),
-            "input": lin(lambda m: m.input_proj), "pos": torch.stack([m.pos_emb[0] for m in ex]),
+            "input": lin(lambda m: m.input_proj), "pos": src.stack([m.pos_emb for m in ex])[:, 0],
             "output": lin(lambda m: m.output_proj),
             "blocks": [
                 {"qkv": lin(lambda m, i=i: m.blocks[i].qkv), "out": lin(lambda m, i=i: m.blocks[i].attn_out),
@@ -379,13 +516,7 @@ class StackedDiT:
         }
 
     def weights(self) -> dict[str, Any]:
-        if torch.is_grad_enabled():
-            self._weights, self._cache_key = None, None
-            return self._build()
-        key = tuple((p._version, p.data_ptr()) for m in self.experts for p in m.parameters())
-        if self._weights is None or key != self._cache_key:
-            self._weights, self._cache_key = self._build(), key
-        return self._weights
+        return cast("dict[str, Any]", self._cached())
 
     def _modulations(self, timesteps: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
         """timesteps (N,), cond (E, N, G) → (E, N, 6dL + 2d) all adaLN parameters."""
@@ -439,42 +570,3 @@ class StackedDiT:
 
     def __call__(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None) -> torch.Tensor:
         return self.forward(sample, self.film_per_sample(timesteps_per_sample(timestep, sample.shape[1]), global_cond))
-
-
-class VmapExperts:
-    """Generic stacked execution of E same-architecture modules with ``torch.func.vmap``.
-
-    ``__call__(*args)`` takes every tensor argument with a leading expert axis E (pass
-    ``in_dims`` to broadcast some), and returns outputs with that axis.
-    """
-
-    def __init__(self, experts: Sequence[nn.Module]) -> None:
-        _check_same_architecture(experts)
-        self.experts = list(experts)
-        self._base = copy.deepcopy(experts[0]).to("meta")
-        self._cache_key: tuple[tuple[int, int], ...] | None = None
-        self._params: dict[str, torch.Tensor] | None = None
-
-    def __deepcopy__(self, memo: dict[int, object]) -> VmapExperts:
-        return VmapExperts([copy.deepcopy(m, memo) for m in self.experts])
-
-    def params(self) -> dict[str, torch.Tensor]:
-        def build() -> dict[str, torch.Tensor]:
-            names = [n for n, _ in self.experts[0].named_parameters()]
-            per = [dict(m.named_parameters()) for m in self.experts]
-            return {n: torch.stack([p[n] for p in per]) for n in names}
-
-        if torch.is_grad_enabled():
-            return build()
-        key = tuple((p._version, p.data_ptr()) for m in self.experts for p in m.parameters())
-        if self._params is None or key != self._cache_key:
-            self._params, self._cache_key = build(), key
-        return self._params
-
-    def __call__(self, *args: object, in_dims: tuple[int | None, ...] | None = None) -> torch.Tensor:
-        dims = in_dims if in_dims is not None else tuple(0 if isinstance(a, torch.Tensor) else None for a in args)
-
-        def one(params: dict[str, torch.Tensor], *a: object) -> torch.Tensor:
-            return functional_call(self._base, params, a)
-
-        return vmap(one, in_dims=(0, *dims), randomness="different")(self.params(), *args)

@@ -10,8 +10,7 @@ modulates every block through adaLN-Zero:
 
 with the modulation layers and the output layer initialised at zero (each block starts as the
 identity, the network as ε̂ = 0). Output ε̂_τ = W_out(LN(h_τ) ⊙ (1 + γ) + β). Attention is
-written with plain matmuls so the whole module works under ``torch.func.vmap`` (the batched
-experts of `mof_core.models.batched.VmapExperts`).
+written with plain matmuls; the batched experts (`mof_core.models.batched.StackedDiT`) mirror it.
 """
 
 from __future__ import annotations

@@ -9,7 +9,19 @@ cameras) and the point-cloud branch, the same for every expert, computed once �
 the proprioception of step s expressed in expert m's proprioceptive frame
 (`mof_core.frames.express_proprio`: left → left EE frame, right → right EE frame, base / base_rel /
 rel_traj → base frame, unless overridden), flattened as poses [p, c¹, c²] (9 each), the gripper
-state and joint positions. The frame is built from the newest step's EE poses.
+state and joint positions. The frame is built from the newest step's EE poses; older steps are
+first brought into the newest step's base frame with the odometry (``base_pose``), so a moving
+base does not show up as arm motion.
+
+Objects (``config.objects``): each expert m also sees every object k at the newest step N in its
+own action frame, once per arm slot a (`mof_core.frames.express_objects`),
+
+    ᵐT_k,a = ᵐT_b[a] ᵇT_k,    u_m = [ ñ(ᵐT_k,a) ]_{a ∈ (left, right), k} ∈ ℝ^{2·K·9},
+
+encoded like the actions, [p̃, c¹, c²] with the position normalized as the frame-exact normalizer
+normalizes arm a's positions in frame m, p̃ = (p − o_{m,a}) / s_m (rotation columns as they are),
+so the object and the arm targets share one scale per expert. u_m is appended once (not per
+step): c_m = [ v_1 … v_T | q_m,1 … q_m,T | u_m ].
 
 Inputs are checked: a missing or wrongly shaped key raises ValueError naming it.
 """
@@ -21,7 +33,7 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import nn
 
-from mof_core.frames import express_proprio, pose_to_vector
+from mof_core.frames import express_objects, express_proprio, pose_to_vector
 from mof_core.models.pointcloud import PointNetEncoder, sample_points
 from mof_core.models.vision import (
     ResNet18Encoder,
@@ -30,9 +42,13 @@ from mof_core.models.vision import (
     resize_images,
     uint8_to_float,
 )
+from mof_core.normalizer import FrameNormalizer
 from mof_core.policy.config import PolicyConfig
 
 _POSE_KEYS = ("ee_left", "ee_right", "base_pose")
+OBJECT_PREFIX = "objects/"
+#: per object: one [p, c¹, c²] view per arm slot of the expert's frame.
+OBJECT_FEATURES = 2 * 9
 
 
 class ObservationEncoder(nn.Module):
@@ -58,7 +74,11 @@ class ObservationEncoder(nn.Module):
         self.proprio_widths = {k: widths[k] for k in config.lowdim_keys}
         self.proprio_dim = sum(self.proprio_widths.values())
         self.step_dim = self.visual_dim + self.proprio_dim
-        self.cond_dim = self.n_obs_steps * self.step_dim
+        self.objects = tuple(config.objects)
+        self.object_dim = OBJECT_FEATURES * len(self.objects)
+        self.cond_dim = self.n_obs_steps * self.step_dim + self.object_dim
+        #: the policy's normalizer (`MoFPolicy.set_normalizer` sets it): object positions use its scales.
+        self.normalizer: FrameNormalizer | None = None
 
     # ------------------------------------------------------------------ validation
     def check_obs(self, obs: Mapping[str, torch.Tensor]) -> int:
@@ -71,7 +91,7 @@ class ObservationEncoder(nn.Module):
             v = obs[key]
             if not isinstance(v, torch.Tensor):
                 raise ValueError(f"observation {key!r} must be a torch tensor, got {type(v).__name__}")
-            if key in _POSE_KEYS:
+            if key in _POSE_KEYS or key.startswith(OBJECT_PREFIX):
                 tail: tuple[int, ...] = (4, 4)
             elif key.startswith("images/"):
                 tail = (v.shape[-3], v.shape[-2], 3) if v.ndim == 5 else (-1,)
@@ -119,9 +139,10 @@ class ObservationEncoder(nn.Module):
         keys = self.config.lowdim_keys
         ee_l = obs["ee_left"].to(torch.float32)
         ee_r = obs["ee_right"].to(torch.float32)
+        # base_pose (odometry) aligns the history whenever present (obs_keys has it for T_obs > 1)
         expressed = express_proprio(
             expert, ee_l, ee_r,
-            base_pose=obs["base_pose"].to(torch.float32) if "base_pose" in keys else None,
+            base_pose=obs["base_pose"].to(torch.float32) if "base_pose" in obs else None,
             proprio_frame=self.proprio_frame(expert),
         )
         parts = []
@@ -131,6 +152,21 @@ class ObservationEncoder(nn.Module):
             else:
                 parts.append(obs[k].to(torch.float32))
         return torch.cat(parts, dim=-1)
+
+    def object_features(self, obs: Mapping[str, torch.Tensor], expert: str) -> torch.Tensor:
+        """(B, 2·K·9): the objects at the newest step in `expert`'s frame, per arm slot (module doc)."""
+        if self.normalizer is None:
+            raise ValueError("object features need the policy's normalizer: call policy.set_normalizer(normalizer) first")
+        if expert not in self.normalizer.frames:
+            raise ValueError(f"normalizer has no frame {expert!r} (fitted: {list(self.normalizer.frames)})")
+        ee_l = obs["ee_left"][:, -1].to(torch.float32)
+        ee_r = obs["ee_right"][:, -1].to(torch.float32)
+        poses = torch.stack([obs[OBJECT_PREFIX + o][:, -1].to(torch.float32) for o in self.objects], dim=1)  # (B, K, 4, 4)
+        seen = pose_to_vector(express_objects(expert, ee_l, ee_r, poses))  # (B, 2, K, 9)
+        scale = float(self.normalizer.position_scale[expert])
+        offset = torch.as_tensor(self.normalizer.position_offset[expert][:2], dtype=seen.dtype, device=seen.device)
+        position = (seen[..., :3] - offset[None, :, None, :]) / scale
+        return torch.cat([position, seen[..., 3:]], dim=-1).reshape(seen.shape[0], self.object_dim)
 
     def conditioning(
         self, obs: Mapping[str, torch.Tensor], frames: Sequence[str], generator: torch.Generator | None = None
@@ -144,6 +180,9 @@ class ObservationEncoder(nn.Module):
             if f not in per_frame:
                 q = self.proprioception(obs, f)
                 step = q if visual is None else torch.cat([visual, q], dim=-1)
-                per_frame[f] = step.reshape(b, self.cond_dim)
+                flat = step.reshape(b, self.n_obs_steps * self.step_dim)
+                if self.objects:
+                    flat = torch.cat([flat, self.object_features(obs, f)], dim=-1)
+                per_frame[f] = flat
             out.append(per_frame[f])
         return torch.stack(out)

@@ -8,9 +8,17 @@ against 4 input vectors at a time in 16 AVX-512 accumulators, every expert and r
 OpenMP task (torch's own OpenMP runtime, so no second thread pool competes for the cores).
 The sum order differs from MKL's, so results agree to float round-off (tests: 1e-4).
 
+bf16 weights (the bf16 inference path) go through a second kernel of the same shape, built from
+its own source (AVX-512 BF16, ``vdpbf16ps``: 32 bf16 products per instruction, fp32
+accumulation): X is rounded to bf16, Y is fp32, and each W row is half the bytes to stream.
+Without AVX-512 BF16 (or outside the size range) ``torch.baddbmm`` in bf16 runs instead
+(`kernel_available_bf16()`).
+
 The C source is compiled on first use with the system C compiler (``cc -O3 -march=native
 -fopenmp``) into ``$MOF_KERNEL_CACHE`` (default ``~/.cache/mof/kernels``), keyed by a hash of
-source, flags and compiler. Without a compiler, without AVX-512, with autograd on, off the CPU,
+source, flags, compiler and CPU (`kernel_cache_key`: ``-march=native`` builds for the CPU it
+runs on, so a home shared between machines must not hand one CPU's binary to another, where it
+can die with an illegal instruction). Without a compiler, without AVX-512, with autograd on, off the CPU,
 or outside N ≤ `MAX_ROWS`, K ≥ `MIN_REDUCTION`, `batched_linear` uses ``torch.baddbmm`` instead (same math);
 `kernel_available()` says which one runs.
 """
@@ -84,10 +92,67 @@ int mof_batched_linear(const float* X, const float* W, const float* bias, float*
 }
 """
 
+#: the bf16 variant (weights and inputs bf16, fp32 accumulation and output): AVX-512 BF16's
+#: ``vdpbf16ps`` takes 32 bf16 pairs per instruction, so each W row is half the bytes to stream.
+#: Its own library: a CPU or compiler without AVX-512 BF16 keeps the fp32 kernel.
+_SOURCE_BF16 = r"""
+#include <immintrin.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <string.h>
+
+static inline float bf16_to_float(uint16_t v) { uint32_t u = (uint32_t)v << 16; float f; memcpy(&f, &u, 4); return f; }
+
+static inline void block4x4_bf16(const uint16_t* w, const uint16_t* x, long K, int ro, int rn, float* out) {
+    __m512 acc[4][4];
+    for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_setzero_ps();
+    long k = 0;
+    for (; k + 32 <= K; k += 32) {
+        __m512bh xv[4], wv[4];
+        for (int j = 0; j < 4; j++) xv[j] = (__m512bh)(j < rn ? _mm512_loadu_si512(x + j * K + k) : _mm512_setzero_si512());
+        for (int i = 0; i < 4; i++) wv[i] = (__m512bh)(i < ro ? _mm512_loadu_si512(w + i * K + k) : _mm512_setzero_si512());
+        for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_dpbf16_ps(acc[i][j], wv[i], xv[j]);
+    }
+    if (k < K) {
+        __mmask32 m = (__mmask32)((1ull << (K - k)) - 1ull);
+        __m512bh xv[4], wv[4];
+        for (int j = 0; j < 4; j++) xv[j] = (__m512bh)(j < rn ? _mm512_maskz_loadu_epi16(m, x + j * K + k) : _mm512_setzero_si512());
+        for (int i = 0; i < 4; i++) wv[i] = (__m512bh)(i < ro ? _mm512_maskz_loadu_epi16(m, w + i * K + k) : _mm512_setzero_si512());
+        for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_dpbf16_ps(acc[i][j], wv[i], xv[j]);
+    }
+    for (int i = 0; i < ro; i++) for (int j = 0; j < rn; j++) out[i * 4 + j] = _mm512_reduce_add_ps(acc[i][j]);
+}
+
+int mof_batched_linear_bf16(const uint16_t* X, const uint16_t* W, const uint16_t* bias, float* Y,
+                            long E, long N, long O, long K, int nthreads) {
+    long ob = (O + 3) / 4;
+    #pragma omp parallel for collapse(2) schedule(dynamic, 8) num_threads(nthreads)
+    for (long e = 0; e < E; e++) {
+        for (long b = 0; b < ob; b++) {
+            long o0 = b * 4;
+            int ro = (int)(O - o0 < 4 ? O - o0 : 4);
+            const uint16_t* w = W + (e * O + o0) * K;
+            for (long n0 = 0; n0 < N; n0 += 4) {
+                int rn = (int)(N - n0 < 4 ? N - n0 : 4);
+                float out[16];
+                block4x4_bf16(w, X + (e * N + n0) * K, K, ro, rn, out);
+                for (int j = 0; j < rn; j++) {
+                    float* y = Y + (e * N + n0 + j) * O + o0;
+                    for (int i = 0; i < ro; i++) y[i] = out[i * 4 + j] + (bias ? bf16_to_float(bias[e * O + o0 + i]) : 0.0f);
+                }
+            }
+        }
+    }
+    return 0;
+}
+"""
+
 _FLAGS = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC"]
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _load_error: str | None = None
+_lib_bf16: ctypes.CDLL | None = None
+_load_error_bf16: str | None = None
 
 
 def _cpu_has_avx512() -> bool:
@@ -113,26 +178,65 @@ def _writable_cache_dir() -> Path:
     raise RuntimeError(f"no writable directory for the compiled kernel (tried {_cache_dir()})")
 
 
-def _build() -> ctypes.CDLL:
+def _cpu_has_avx512_bf16() -> bool:
+    try:
+        return "avx512_bf16" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
+def cpu_identity(cpuinfo: str | None = None) -> str:
+    """What ``-march=native`` depends on: the machine, and of /proc/cpuinfo's first processor
+    the vendor, family, model, model name and the sorted feature flags (``flags``; ``Features``
+    on ARM). ``cpuinfo`` is the file's text (read here when None); unreadable → the machine only."""
+    import platform
+
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    first = cpuinfo.strip().split("\n\n", 1)[0]
+    fields: dict[str, str] = {}
+    for line in first.splitlines():
+        key, sep, value = line.partition(":")
+        if sep:
+            fields.setdefault(key.strip().lower(), value.strip())
+    parts = [platform.machine()]
+    for key in ("vendor_id", "cpu family", "model", "model name", "cpu implementer", "cpu part"):
+        parts.append(f"{key}={fields.get(key, '')}")
+    flags = fields.get("flags", fields.get("features", ""))
+    parts.append("flags=" + " ".join(sorted(set(flags.split()))))
+    return "; ".join(parts)
+
+
+def kernel_cache_key(source: str, compiler_version: str, cpu: str | None = None) -> str:
+    """The compiled library's cache key: a hash of the source, the flags, the compiler's
+    ``--version`` and the CPU (`cpu_identity`, read here when None)."""
+    cpu = cpu_identity() if cpu is None else cpu
+    return hashlib.sha256("\0".join([source, " ".join(_FLAGS), compiler_version, cpu]).encode()).hexdigest()[:16]
+
+
+def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear") -> ctypes.CDLL:
     cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if cc is None:
         raise RuntimeError("no C compiler (cc / gcc) on PATH")
     if not _cpu_has_avx512():
         raise RuntimeError("the CPU has no AVX-512")
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    key = hashlib.sha256((_SOURCE + " ".join(_FLAGS) + version).encode()).hexdigest()[:16]
-    target = _writable_cache_dir() / f"mof_batched_linear_{key}.so"
+    key = kernel_cache_key(source, version)
+    target = _writable_cache_dir() / f"{symbol}_{key}.so"
     if not target.exists():
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
             src = Path(tmp) / "kernel.c"
-            src.write_text(_SOURCE)
+            src.write_text(source)
             out = Path(tmp) / "kernel.so"
             proc = subprocess.run([cc, *_FLAGS, str(src), "-o", str(out)], capture_output=True, text=True, check=False)
             if proc.returncode != 0:
                 raise RuntimeError(f"compiling the kernel failed: {proc.stderr.strip()[:500]}")
             os.replace(out, target)  # atomic: concurrent builders race harmlessly
     lib = ctypes.CDLL(str(target))
-    fn = lib.mof_batched_linear
+    fn = getattr(lib, symbol)
     fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_int]
     fn.restype = ctypes.c_int
     return lib
@@ -154,6 +258,30 @@ def _library() -> ctypes.CDLL | None:
     return _lib
 
 
+def _library_bf16() -> ctypes.CDLL | None:
+    global _lib_bf16, _load_error_bf16
+    if _lib_bf16 is not None or _load_error_bf16 is not None:
+        return _lib_bf16
+    with _lock:
+        if _lib_bf16 is None and _load_error_bf16 is None:
+            if os.environ.get("MOF_DISABLE_KERNEL"):
+                _load_error_bf16 = "disabled by MOF_DISABLE_KERNEL"
+            elif not _cpu_has_avx512_bf16():
+                _load_error_bf16 = "the CPU has no AVX-512 BF16"
+            else:
+                try:
+                    _lib_bf16 = _build(_SOURCE_BF16, "mof_batched_linear_bf16")
+                except (RuntimeError, OSError) as exc:
+                    _load_error_bf16 = str(exc)
+    return _lib_bf16
+
+
+def kernel_available_bf16() -> tuple[bool, str]:
+    """(True, "avx512-bf16 kernel") or (False, why not): what `batched_linear` runs for bf16 weights."""
+    lib = _library_bf16()
+    return (True, "avx512-bf16 kernel") if lib is not None else (False, _load_error_bf16 or "unknown")
+
+
 def kernel_available() -> tuple[bool, str]:
     """(True, "avx512 kernel") or (False, why not): what `batched_linear` runs without autograd."""
     lib = _library()
@@ -168,11 +296,17 @@ def batched_linear_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
 
 
 def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """Y (E, N, O) = X (E, N, K) W (E, O, K)ᵀ + b (E, O), with the streaming kernel when it applies."""
+    """Y (E, N, O) = X (E, N, K) W (E, O, K)ᵀ + b (E, O), with the streaming kernel when it applies.
+
+    bf16 weights (the bf16 inference path): X is rounded to bf16, the products accumulate in
+    fp32 and Y is fp32 (the activations between layers stay fp32; only the weights and the
+    multiplication are bf16)."""
     e, n, k = x.shape
     if weight.shape[0] != e or weight.shape[2] != k or (bias is not None and bias.shape != weight.shape[:2]):
         raise ValueError(f"batched_linear: x {tuple(x.shape)}, weight {tuple(weight.shape)}, bias "
                          f"{None if bias is None else tuple(bias.shape)} do not fit")
+    if weight.dtype == torch.bfloat16:
+        return _batched_linear_bf16(x, weight, bias)
     use_kernel = (
         n <= MAX_ROWS and k >= MIN_REDUCTION and x.device.type == "cpu" and x.dtype == torch.float32 and weight.dtype == torch.float32
         and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
@@ -187,4 +321,31 @@ def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
     y = torch.empty((e, n, weight.shape[1]), dtype=torch.float32)
     lib.mof_batched_linear(x.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
                            e, n, weight.shape[1], k, torch.get_num_threads())
+    return y
+
+
+def batched_linear_bf16_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """Reference of the bf16 path: bf16 X and W, product in torch (oneDNN), fp32 Y."""
+    xb = x.to(torch.bfloat16)
+    if bias is None:
+        return torch.bmm(xb, weight.transpose(1, 2)).to(torch.float32)
+    return torch.baddbmm(bias.to(torch.bfloat16)[:, None, :], xb, weight.transpose(1, 2)).to(torch.float32)
+
+
+def _batched_linear_bf16(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    e, n, k = x.shape
+    use_kernel = (
+        n <= MAX_ROWS and k >= MIN_REDUCTION and x.device.type == "cpu"
+        and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
+    )
+    lib = _library_bf16() if use_kernel else None
+    if lib is None:
+        return batched_linear_bf16_torch(x, weight, bias)
+    xb = x.to(torch.bfloat16).contiguous()
+    weight = weight.contiguous()
+    if bias is not None:
+        bias = bias.to(torch.bfloat16).contiguous()
+    y = torch.empty((e, n, weight.shape[1]), dtype=torch.float32)
+    lib.mof_batched_linear_bf16(xb.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
+                                e, n, weight.shape[1], k, torch.get_num_threads())
     return y

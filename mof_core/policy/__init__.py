@@ -1,4 +1,7 @@
-"""MoF policies and baselines: `build_policy(config)`, `PolicyConfig`, presets, `load_policy`.
+"""MoF policies and baselines: `build_policy(config)`, `PolicyConfig`, presets.
+
+A trained policy is loaded with `mof_core.train.checkpoint.load_policy` (the training package
+depends on this one, never the other way round).
 
     policy = build_policy(preset("small"))
     policy.set_normalizer(normalizer)
@@ -8,7 +11,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mof_core.policy.config import (
@@ -30,8 +32,9 @@ if TYPE_CHECKING:  # the torch modules are imported on first use, not with the c
     from mof_core.policy.mof import MoFPolicy
 
 
-def build_policy(config: PolicyConfig | dict[str, Any]) -> MoFPolicy:
-    """The policy a config describes (MoF, single-frame DP, same-frame ensemble, or MoE-DP)."""
+def build_policy(config: PolicyConfig | dict[str, Any], expert_device: str | None = None) -> MoFPolicy:
+    """The policy a config describes (MoF, single-frame DP, same-frame ensemble, or MoE-DP);
+    `expert_device` ``"meta"`` builds the frame experts without storage (see `MoFPolicy`)."""
     from mof_core.policy.baselines import MoEDPPolicy
     from mof_core.policy.mof import MoFPolicy
 
@@ -39,17 +42,10 @@ def build_policy(config: PolicyConfig | dict[str, Any]) -> MoFPolicy:
         config = PolicyConfig.from_dict(config)
     if not isinstance(config, PolicyConfig):
         raise ValueError(f"build_policy needs a PolicyConfig or its dict, got {type(config).__name__}")
-    return MoEDPPolicy(config) if config.method == "moe_dp" else MoFPolicy(config)
-
-
-def load_policy(path: str | Path, device: str = "cpu") -> MoFPolicy:
-    """A trained policy from a checkpoint (EMA weights, normalizer set): see mof_core.train.checkpoint."""
-    from mof_core.train.checkpoint import load_policy as _load
-
-    return _load(path, device)
+    return MoEDPPolicy(config, expert_device) if config.method == "moe_dp" else MoFPolicy(config, expert_device)
 
 
 __all__ = [
     "PRESETS", "VARIANTS", "CameraConfig", "DiTConfig", "PointCloudConfig", "PolicyConfig", "PolicyOutput",
-    "SchedulerConfig", "UnetConfig", "VisionConfig", "build_policy", "load_policy", "preset", "with_variant",
+    "SchedulerConfig", "UnetConfig", "VisionConfig", "build_policy", "preset", "with_variant",
 ]

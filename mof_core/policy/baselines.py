@@ -42,10 +42,10 @@ class ConditioningMoE(nn.Module):
 class MoEDPPolicy(MoFPolicy):
     """Diffusion Policy in one frame with a mixture of experts in the conditioning pathway."""
 
-    def __init__(self, config: PolicyConfig) -> None:
+    def __init__(self, config: PolicyConfig, expert_device: torch.device | str | None = None) -> None:
         if config.method != "moe_dp":
             raise ValueError(f"MoEDPPolicy needs method 'moe_dp', got {config.method!r}")
-        super().__init__(config)
+        super().__init__(config, expert_device)
         self.cond_moe = ConditioningMoE(self.obs_encoder.cond_dim, config.moe_experts, config.moe_hidden)
 
     @property

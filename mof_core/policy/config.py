@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from mof_core.action_space import ActionLayout
+from mof_core.diffusion_config import BETA_SCHEDULES as BETA_SCHEDULES  # re-exported: the diffusion
+from mof_core.diffusion_config import SchedulerConfig as SchedulerConfig  # layer owns them (old path works)
 from mof_core.frames import FRAME_NAMES
 
 METHODS = ("mof", "dp", "moe_dp")
@@ -42,7 +44,6 @@ DENOISERS = ("unet", "dit")
 LAYOUTS = ("bimanual", "bimanual_hand", "real")
 #: low-dimensional observation keys a policy may use (docs/interfaces.md).
 LOWDIM_KEYS = ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos")
-BETA_SCHEDULES = ("squaredcos_cap_v2", "linear", "scaled_linear")
 
 
 def _positive_int(name: str, v: Any) -> int:
@@ -152,30 +153,6 @@ class PointCloudConfig:
 
 
 @dataclass
-class SchedulerConfig:
-    """diffusers DDIMScheduler settings."""
-
-    num_train_timesteps: int = 50
-    num_inference_steps: int = 16
-    beta_schedule: str = "squaredcos_cap_v2"
-    prediction_type: str = "epsilon"
-    clip_sample: bool = True
-
-    def __post_init__(self) -> None:
-        _positive_int("scheduler.num_train_timesteps", self.num_train_timesteps)
-        _positive_int("scheduler.num_inference_steps", self.num_inference_steps)
-        if self.num_inference_steps > self.num_train_timesteps:
-            raise ValueError(
-                f"scheduler.num_inference_steps ({self.num_inference_steps}) exceeds num_train_timesteps "
-                f"({self.num_train_timesteps})"
-            )
-        if self.beta_schedule not in BETA_SCHEDULES:
-            raise ValueError(f"scheduler.beta_schedule must be one of {BETA_SCHEDULES}, got {self.beta_schedule!r}")
-        if self.prediction_type != "epsilon":
-            raise ValueError(f"scheduler.prediction_type must be 'epsilon' (MoF fuses noise predictions), got {self.prediction_type!r}")
-
-
-@dataclass
 class PolicyConfig:
     """A MoF policy or one of its baselines; see the module docstring."""
 
@@ -198,6 +175,10 @@ class PolicyConfig:
     #: frame for every expert's proprioception instead of `mof_core.frames.PROPRIO_FRAME`, per
     #: expert name (real robot: {"rel_traj": "left"}).
     proprio_frame_override: dict[str, str] = field(default_factory=dict)
+    #: task objects the policy observes (``objects/<name>``: 4x4 pose in the base frame of each
+    #: step, `mof_core.data.store`); each expert sees them at the newest step in its own frame
+    #: (`mof_core.frames.express_objects`). Empty: a policy blind to the objects.
+    objects: tuple[str, ...] = ()
     denoiser: str = "unet"
     unet: UnetConfig = field(default_factory=UnetConfig)
     dit: DiTConfig = field(default_factory=DiTConfig)
@@ -226,6 +207,7 @@ class PolicyConfig:
             self.scheduler = SchedulerConfig(**self.scheduler)
         self.experts = tuple(self.experts)
         self.lowdim_keys = tuple(self.lowdim_keys)
+        self.objects = tuple(self.objects)
         self.proprio_frame_override = dict(self.proprio_frame_override)
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
@@ -263,6 +245,11 @@ class PolicyConfig:
         for k in ("ee_left", "ee_right"):
             if k not in self.lowdim_keys:
                 raise ValueError(f"lowdim_keys must include {k!r}: the frames are built from the EE poses")
+        if len(set(self.objects)) != len(self.objects):
+            raise ValueError(f"objects must be distinct, got {list(self.objects)}")
+        for name in self.objects:
+            if not isinstance(name, str) or not name or "/" in name:
+                raise ValueError(f"objects: {name!r} must be a non-empty name without '/'")
         for name, frame in self.proprio_frame_override.items():
             if name not in FRAME_NAMES or frame not in ("base", "left", "right"):
                 raise ValueError(f"proprio_frame_override {name!r}: {frame!r} must map a frame to base/left/right")
@@ -295,7 +282,13 @@ class PolicyConfig:
 
     @property
     def obs_keys(self) -> tuple[str, ...]:
-        keys = list(self.lowdim_keys) + [f"images/{c.name}" for c in self.vision.cameras]
+        """Every observation key the policy reads: its low-dim features, ``base_pose`` whenever the
+        history has more than one step (odometry brings older steps into the newest base frame,
+        `mof_core.frames.express_proprio`), ``objects/<name>``, images, points."""
+        keys = list(self.lowdim_keys)
+        if self.n_obs_steps > 1 and "base_pose" not in keys:
+            keys.append("base_pose")
+        keys += [f"objects/{o}" for o in self.objects] + [f"images/{c.name}" for c in self.vision.cameras]
         if self.pointcloud.enabled:
             keys.append(f"points/{self.pointcloud.camera}")
         return tuple(keys)

@@ -28,6 +28,7 @@ give the same result.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -88,7 +89,9 @@ def unique_expert_names(frames: tuple[str, ...]) -> tuple[str, ...]:
 class MoFPolicy(nn.Module):
     """MoF (router or uniform weights) and, with one expert, single-frame Diffusion Policy."""
 
-    def __init__(self, config: PolicyConfig) -> None:
+    def __init__(self, config: PolicyConfig, expert_device: torch.device | str | None = None) -> None:
+        """`expert_device` ``"meta"``: the frame experts are built without storage, for a loader that
+        allocates them once, stacked, in the inference dtype (`mof_core.policy.inference`)."""
         super().__init__()
         self.config = config
         self.layout: ActionLayout = config.action_layout
@@ -96,7 +99,8 @@ class MoFPolicy(nn.Module):
         self.canonical = config.canonical
         self.obs_encoder = ObservationEncoder(config)
         cond_dim = self.obs_encoder.cond_dim
-        self.denoisers = nn.ModuleList([self._make_denoiser(cond_dim) for _ in self.frames])
+        with torch.device(expert_device) if expert_device is not None else contextlib.nullcontext():
+            self.denoisers = nn.ModuleList([self._make_denoiser(cond_dim) for _ in self.frames])
         self.router: FrameRouter | None = None
         if config.method == "mof" and config.weighting == "router":
             step_dim = config.unet.step_embed_dim if config.denoiser == "unet" else config.dit.step_embed_dim
@@ -138,6 +142,7 @@ class MoFPolicy(nn.Module):
             raise ValueError(f"normalizer lacks frames {missing} (fitted: {list(normalizer.frames)}; policy needs {list(self.config.frames_needed)})")
         self._normalizer = normalizer
         self._ops = NormalizedFrameOps(normalizer, self.canonical)
+        self.obs_encoder.normalizer = normalizer  # object positions are normalized with its scales
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters of the observation encoder, of one expert, of all experts and in total."""
@@ -185,15 +190,41 @@ class MoFPolicy(nn.Module):
         x_m = plan.states_to_experts(x)
         if self.config.ortho_projection:
             projected = plan.states_to_experts(project_rotation_columns(x, self.layout))
-            moved = torch.tensor([f != self.canonical for f in self.frames], device=x.device)[:, None, None, None]
-            x_m = torch.where(moved, projected, x_m)
+            moved = torch.tensor([f != self.canonical for f in self.frames])[:, None, None, None]
+            x_m = torch.where(moved.to(x.device, non_blocking=True), projected, x_m)
         return x_m
 
     def _executor(self) -> StackedUnet1D | StackedDiT:
         if self._stacked is None or self._stacked.experts != list(self.denoisers):
             experts = list(self.denoisers)
-            self._stacked = StackedUnet1D(experts) if self.config.denoiser == "unet" else StackedDiT(experts)  # type: ignore[arg-type]
+            dtype = None if self._stacked is None else self._stacked.dtype
+            self._stacked = StackedUnet1D(experts, dtype) if self.config.denoiser == "unet" else StackedDiT(experts, dtype)  # type: ignore[arg-type]
         return self._stacked
+
+    def stacked_experts(self) -> StackedUnet1D | StackedDiT:
+        """The batched executor of the frame experts; its stacked tensors are the experts' weights
+        once it ran without autograd (`mof_core.models.batched`: one copy of the weights)."""
+        return self._executor()
+
+    @property
+    def expert_dtype(self) -> torch.dtype:
+        """The dtype the frame experts' weights are stored in (fp32, or bf16 for inference)."""
+        return next(self.denoisers[0].parameters()).dtype
+
+    def set_inference_dtype(self, dtype: torch.dtype, device: torch.device | str = "cpu") -> None:
+        """Store the frame experts' weights once, stacked, in `dtype` (``torch.bfloat16`` or
+        ``torch.float32``); the observation encoder and the router stay fp32.
+
+        Where the casts are in bf16 (everything else is fp32): the experts' products round their
+        input to bf16 and return fp32 (`mof_core.models.skinny_gemm.batched_linear`, the batched
+        path) or run under bf16 autocast with the result cast back (`loop_unet`, the loop path).
+        The denoising state x, the scheduler update, the frame maps ᵐ𝒯_c / ᶜ𝐓_m (the plan is
+        built from the fp32 EE poses), the fusion Σ w_m ε_m and the unnormalization stay fp32, so
+        the frame change is exactly the fp32 one. Inference only: training needs fp32 weights
+        (``set_inference_dtype(torch.float32)`` converts back)."""
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"inference dtype must be torch.float32 or torch.bfloat16, got {dtype}")
+        self._executor().bind(dtype, device)
 
     def expert_predictions(
         self, x_m: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, execution: str | None = None
@@ -283,7 +314,8 @@ class MoFPolicy(nn.Module):
         n_steps = self.config.scheduler.num_inference_steps
         timesteps = inference_timesteps(self.scheduler, n_steps, cond.device)
         execution = execution or ("batched" if self.config.batched_experts else "loop")
-        ex = self._executor() if execution == "batched" and len(self.frames) > 1 else None
+        # batched: also for one expert (single-frame DP), so MoF and DP run the same kernels
+        ex = self._executor() if execution == "batched" else None
         film = ex.film_table(timesteps, cond) if ex is not None else None
         like = cond[0]
 

@@ -1,10 +1,12 @@
 """Checkpoints: a directory of safetensors weights and one JSON config. No pickle anywhere.
 
-Layout of ``<dir>/`` (format ``mof-checkpoint``, schema version 1)::
+Layout of ``<dir>/`` (format ``mof-checkpoint``, schema version 2)::
 
     config.json            schema_version, format, step, run config (policy config + TrainConfig),
                            action layout, normalizer statistics, train state (optimizer param
                            groups, schedule step, EMA step, data position), sha256 of each file
+                           (``files``, the manifest) and ``config_sha256``: the sha256 of the
+                           config itself (`config_sha256`: its canonical JSON without that key)
     model.safetensors      ``ema/<name>``: the EMA weights (what inference uses) and
                            ``raw/<name>``: the optimizer's weights (what training resumes from)
     optimizer.safetensors  AdamW moments ``state/<param index>/<key>`` and the RNG states
@@ -13,8 +15,10 @@ Layout of ``<dir>/`` (format ``mof-checkpoint``, schema version 1)::
 `save_checkpoint` writes into ``<dir>.tmp`` and renames it, so a crash never leaves a half
 checkpoint under the final name. `load_checkpoint` refuses, with an error naming the problem, a
 missing directory or file (FileNotFoundError), a config.json that is not valid JSON or not a
-checkpoint of this format or version, a file whose sha256 differs from the one recorded (a
-corrupt or swapped file), and weights whose names or shapes do not match the policy the config
+checkpoint of this format or version, a config whose content differs from its recorded
+``config_sha256`` (an edited config: a horizon changed from 16 to 32 would build another policy
+around the same weights), a file whose sha256 differs from the one recorded (a corrupt or swapped
+file), and weights whose names or shapes do not match the policy the config
 builds (ValueError). Nothing is loaded into a policy before all checks pass.
 """
 
@@ -43,7 +47,9 @@ if TYPE_CHECKING:
     from mof_core.policy.mof import MoFPolicy
 
 FORMAT = "mof-checkpoint"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: what each schema version added (for the refusal message of an older checkpoint).
+SCHEMA_CHANGES: dict[int, str] = {2: "config.json covered by its own sha256 (config_sha256)"}
 CONFIG_FILE = "config.json"
 MODEL_FILE = "model.safetensors"
 OPTIMIZER_FILE = "optimizer.safetensors"
@@ -57,6 +63,13 @@ def sha256_of(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def config_sha256(config: dict[str, Any]) -> str:
+    """sha256 of a checkpoint config's content: canonical JSON (sorted keys, no spaces) of every key
+    but ``config_sha256``. Reformatting config.json keeps it; changing any value does not."""
+    body = {k: v for k, v in config.items() if k != "config_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 @dataclass
@@ -153,6 +166,9 @@ def save_checkpoint(
         "files": {MODEL_FILE: sha256_of(tmp / MODEL_FILE), OPTIMIZER_FILE: sha256_of(tmp / OPTIMIZER_FILE)},
         "extra": extra or {},
     }
+    # hash what a reader will parse (the JSON round trip), not the in-memory values
+    config = json.loads(json.dumps(config))
+    config["config_sha256"] = config_sha256(config)
     (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2, sort_keys=True))
     if directory.exists():
         shutil.rmtree(directory)
@@ -194,10 +210,22 @@ def read_checkpoint_config(path: str | Path) -> tuple[Path, dict[str, Any]]:
         raise ValueError(f"checkpoint {directory}: {CONFIG_FILE} is not valid JSON ({exc})") from exc
     if not isinstance(config, dict) or config.get("format") != FORMAT:
         raise ValueError(f"checkpoint {directory}: {CONFIG_FILE} is not a {FORMAT} config")
-    if config.get("schema_version") != SCHEMA_VERSION:
+    version = config.get("schema_version")
+    if isinstance(version, int) and not isinstance(version, bool) and 0 < version < SCHEMA_VERSION:
+        added = "; ".join(SCHEMA_CHANGES[v] for v in range(version + 1, SCHEMA_VERSION + 1) if v in SCHEMA_CHANGES)
+        raise ValueError(f"checkpoint {directory}: schema version {version}, this code reads {SCHEMA_VERSION} "
+                         f"(adds {added}): retrain it with `mof train`")
+    if version != SCHEMA_VERSION:
         raise ValueError(
             f"checkpoint {directory}: unknown schema version {config.get('schema_version')!r} (this code reads {SCHEMA_VERSION})"
         )
+    recorded = config.get("config_sha256")
+    if not isinstance(recorded, str):
+        raise ValueError(f"checkpoint {directory}: {CONFIG_FILE} records no sha256 of itself (config_sha256)")
+    actual = config_sha256(config)
+    if actual != recorded:
+        raise ValueError(f"checkpoint {directory}: {CONFIG_FILE} was edited or is corrupt (sha256 of its content "
+                         f"{actual[:12]}… != recorded {recorded[:12]}…); a checkpoint's config belongs to its weights")
     for key in ("run", "layout", "normalizer", "train_state", "files"):
         if key not in config:
             raise ValueError(f"checkpoint {directory}: {CONFIG_FILE} has no {key!r}")

@@ -61,18 +61,22 @@ def run(args: argparse.Namespace) -> int:
     from mof_core.train.setup import prepare_training
 
     resume = None
-    if args.resume is not None:
-        resume_path = Path(args.resume) if args.resume else Path(args.out) / LATEST
-        resume = load_checkpoint(resume_path, for_resume=True)
-        run_config = resume.run_config
-        if args.overrides:
-            raise SystemExit("mof train: --set cannot change a resumed run (its config comes from the checkpoint)")
-    else:
-        run_config = load_run_config(args.config, args.overrides)
-    run_config = _with_cli_overrides(run_config, args)
+    if args.resume is not None and args.overrides:
+        raise SystemExit("mof train: --set cannot change a resumed run (its config comes from the checkpoint)")
+    try:  # the inputs: a missing or broken one is one line with the reason, before anything is written
+        if args.resume is not None:
+            resume_path = Path(args.resume) if args.resume else Path(args.out) / LATEST
+            resume = load_checkpoint(resume_path, for_resume=True)
+            run_config = resume.run_config
+        else:
+            run_config = load_run_config(args.config, args.overrides)
+        run_config = _with_cli_overrides(run_config, args)
+        store = EpisodeStore.open(args.data)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"mof train: {exc}", file=sys.stderr)
+        return 2
     ctx = init_distributed(run_config.train.device)
     try:
-        store = EpisodeStore.open(args.data)
         t0 = time.monotonic()
         setup = prepare_training(run_config, store, resume=resume, progress=not args.no_progress)
         from mof_core.train.loop import train

@@ -9,4 +9,14 @@ from sim_bridge.tasks.serving import Serving
 
 TASKS: dict[str, type[Task]] = {LiftTray.name: LiftTray, Serving.name: Serving, Pouring.name: Pouring}
 
-__all__ = ["EVAL_SEEDS", "TASKS", "TRAIN_SEEDS", "Task", "is_eval_seed"]
+
+def make_task(task: str | Task) -> Task:
+    """A task instance by name (`TASKS`) or the instance itself."""
+    if isinstance(task, Task):
+        return task
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
+    return TASKS[task]()
+
+
+__all__ = ["EVAL_SEEDS", "TASKS", "TRAIN_SEEDS", "Task", "is_eval_seed", "make_task"]

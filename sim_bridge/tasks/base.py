@@ -1,5 +1,11 @@
 """What a simulated task is: objects added to the robot's MjSpec, a seeded randomization, a
-success check and a scripted demonstration plan.
+success check, the objects a policy observes and a scripted demonstration plan.
+
+Objects: ``Task.objects`` names the bodies whose poses are the task's object state (a table is
+among them when the robot must drive to it: a policy that sees only proprioception and objects
+could not otherwise know how far to drive); ``Task.object_poses`` gives their 4x4 poses in the
+world (= odometry) frame. A table's body sits at the centre of its top surface, so its pose says
+where the surface is.
 
 Seeds: training and demonstrations use `TRAIN_SEEDS`; evaluation uses the held-out
 `EVAL_SEEDS`, which `mof demos` refuses, so no evaluated initial state is ever in a dataset.
@@ -8,14 +14,18 @@ Seeds: training and demonstrations use `TRAIN_SEEDS`; evaluation uses the held-o
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
-if TYPE_CHECKING:  # pragma: no cover
-    from sim_bridge.scripted import Phase
-    from sim_bridge.sim_env import SimEnv
+from sim_bridge.tasks.plan import ACTION_DT, Phase, Waypoint, WorldView
+
+#: The mobile tasks' table: top size (x, y) and height of its top surface (m).
+TABLE_SIZE = (0.6, 1.0)
+TABLE_HEIGHT = 0.75
+#: Peak base speed (m/s) of a scripted drive (the wheels allow 0.314).
+DRIVE_SPEED = 0.22
 
 TRAIN_SEEDS = range(0, 1_000_000)
 EVAL_SEEDS = range(1_000_000, 1_010_000)
@@ -37,6 +47,14 @@ def pose(rot: np.ndarray | None = None, pos: np.ndarray | list[float] | None = N
         out[:3, :3] = rot
     if pos is not None:
         out[:3, 3] = pos
+    return out
+
+
+def invert_pose(t: np.ndarray) -> np.ndarray:
+    """T⁻¹ of a rigid 4x4 transform: [Rᵀ, −Rᵀp]."""
+    out = np.eye(4)
+    out[:3, :3] = t[:3, :3].T
+    out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
     return out
 
 
@@ -89,21 +107,38 @@ def tilt_angle(rot: np.ndarray) -> float:
 
 
 def add_table(
-    spec: mujoco.MjSpec, name: str, near_edge_x: float, size_x: float, size_y: float, height: float, thickness: float = 0.04
-) -> None:
-    """A table: a top slab with its near edge at x = near_edge_x and four legs (fixed to the world)."""
-    body = spec.worldbody.add_body(name=name, pos=[near_edge_x + size_x / 2, 0.0, 0.0])
+    parent: mujoco.MjsBody, name: str, centre_xy: tuple[float, float], size_x: float, size_y: float, height: float,
+    thickness: float = 0.04,
+) -> mujoco.MjsBody:
+    """A table under ``parent``: a body ``name`` at the centre of the top surface (z = height)
+    holding the top slab (geom ``<name>_top``) and four legs that reach down to z = 0."""
+    body = parent.add_body(name=name, pos=[centre_xy[0], centre_xy[1], height])
     body.add_geom(
         name=f"{name}_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[size_x / 2, size_y / 2, thickness / 2],
-        pos=[0, 0, height - thickness / 2], rgba=[0.55, 0.4, 0.25, 1.0], friction=[1.0, 0.005, 0.0001],
+        pos=[0, 0, -thickness / 2], rgba=[0.55, 0.4, 0.25, 1.0], friction=[1.0, 0.005, 0.0001],
     )  # fmt: skip
     leg_h = (height - thickness) / 2
     for sx in (-1, 1):
         for sy in (-1, 1):
             body.add_geom(
                 type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, leg_h],
-                pos=[sx * (size_x / 2 - 0.03), sy * (size_y / 2 - 0.03), leg_h], rgba=[0.3, 0.2, 0.1, 1.0],
+                pos=[sx * (size_x / 2 - 0.03), sy * (size_y / 2 - 0.03), leg_h - height], rgba=[0.3, 0.2, 0.1, 1.0],
             )  # fmt: skip
+    return body
+
+
+def drive_distance(view: WorldView, clearance: float) -> float:
+    """How far to drive straight ahead to stop ``clearance`` m short of the table's near edge:
+    the table's centre in the base frame, minus half its depth, minus the clearance."""
+    table_in_base = invert_pose(view.base_pose()) @ view.object_pose("table")
+    return float(table_in_base[0, 3] - TABLE_SIZE[0] / 2 - clearance)
+
+
+def drive_waypoint(distance: float, gripper: tuple[float, float]) -> Waypoint:
+    """A straight drive of ``distance`` m whose minimum-jerk profile peaks at DRIVE_SPEED
+    (peak rate of s is 1.875/T)."""
+    duration = max(2.0, 1.875 * abs(distance) / DRIVE_SPEED)
+    return Waypoint(round(duration / ACTION_DT) * ACTION_DT, None, None, gripper, base_forward=distance)
 
 
 class Task(ABC):
@@ -116,6 +151,8 @@ class Task(ABC):
     time_limit: ClassVar[float]
     #: Gripper commands (left, right) the episode starts with (1 = closed on an object).
     initial_gripper: ClassVar[tuple[float, float]] = (0.0, 0.0)
+    #: Bodies whose poses are the task's observed object state (see the module docstring).
+    objects: ClassVar[tuple[str, ...]]
 
     @abstractmethod
     def build(self, spec: mujoco.MjSpec) -> None:
@@ -136,7 +173,13 @@ class Task(ABC):
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         """Whether the task is achieved in the current state."""
 
+    def object_poses(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """World (odometry) 4x4 pose of each body in ``objects`` (from the last kinematics)."""
+        return {name: body_pose(model, data, name) for name in self.objects}
+
     @abstractmethod
-    def phases(self, env: SimEnv) -> list[Phase]:
-        """The scripted demonstration: phases whose waypoints are resolved in object frames
-        when the phase starts (DexMimicGen-style)."""
+    def phases(self) -> list[Phase]:
+        """A fresh scripted plan for one episode: phases (functions of a `WorldView`) whose
+        waypoints are resolved in object frames when the phase starts (DexMimicGen-style).
+        Phases of one plan may share memory (e.g. where an object was picked up), so take a
+        new plan per episode."""

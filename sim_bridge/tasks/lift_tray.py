@@ -6,20 +6,18 @@ the tray's centre x ∈ [0.50, 0.58] m, y ∈ [-0.04, 0.04] m in front of the ba
 Success: the tray is ≥ 0.08 m above its resting height and tilted < 15°.
 Scripted plan (9 s, 45 actions): pre-grasp 0.10 m above each handle, descend, settle, close,
 lift, hold. The handles have sprung play on the tray (see `build`).
+Objects observed: the tray (its body frame: centre of the plate, x across the handles' thin side).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
 from sim_bridge.tasks.base import Task, add_table, body_pose, pose, set_free_body, tilt_angle, yaw_rotation
-
-if TYPE_CHECKING:  # pragma: no cover
-    from sim_bridge.scripted import Phase
-    from sim_bridge.sim_env import SimEnv
+from sim_bridge.tasks.plan import Phase, Waypoint, WorldView, hold_phase
 
 TABLE_HEIGHT = 0.75
 TABLE_NEAR_EDGE = 0.36
@@ -40,9 +38,10 @@ class LiftTray(Task):
     time_limit: ClassVar[float] = 10.0
     success_height: ClassVar[float] = 0.08
     success_tilt: ClassVar[float] = np.deg2rad(15.0)
+    objects: ClassVar[tuple[str, ...]] = ("tray",)
 
     def build(self, spec: mujoco.MjSpec) -> None:
-        add_table(spec, "table", TABLE_NEAR_EDGE, 0.6, 1.0, TABLE_HEIGHT)
+        add_table(spec.worldbody, "table", (TABLE_NEAR_EDGE + 0.3, 0.0), 0.6, 1.0, TABLE_HEIGHT)
         tray = spec.worldbody.add_body(name="tray", pos=[0.55, 0.0, TABLE_HEIGHT + PLATE_HALF[2]])
         tray.add_freejoint(name="tray_free")
         tray.add_geom(
@@ -50,8 +49,8 @@ class LiftTray(Task):
             rgba=[0.2, 0.5, 0.8, 1.0], friction=[1.0, 0.005, 0.0001],
         )  # fmt: skip
         for sign, label in ((1, "left"), (-1, "right")):
-            # Each handle sits on the tray with a little sprung play (±12 mm in x, y and z, ±12°
-            # of pitch), like a real tray's handles: two hands gripping one rigid object otherwise
+            # Each handle sits on the tray with a little sprung play (±30 mm in x and y, ±15 mm in
+            # z, ±12° of pitch; 300 N/m springs, so a 3 N pull moves it 1 cm), like a real tray's handles: two hands gripping one rigid object otherwise
             # fight each other through it (or press it into the table) with tens of newtons for
             # millimetres of tracking error.
             handle = tray.add_body(name=f"tray_handle_{label}", pos=[0.0, sign * HANDLE_Y, PLATE_HALF[2] + HANDLE_HALF[2]])
@@ -90,11 +89,9 @@ class LiftTray(Task):
         local = pose(TOP_DOWN, [0.0, sign * HANDLE_Y, PLATE_HALF[2] + GRASP_HEIGHT + above])
         return tray @ local
 
-    def phases(self, env: SimEnv) -> list[Phase]:
-        from sim_bridge.scripted import Waypoint, hold_phase
-
-        def reach(env: SimEnv) -> list[Waypoint]:
-            tray = body_pose(env.model, env.data, "tray")
+    def phases(self) -> list[Phase]:
+        def reach(view: WorldView) -> list[Waypoint]:
+            tray = view.object_pose("tray")
             pre = {s: self.grasp_pose(tray, s, above=0.10) for s in ("left", "right")}
             at = {s: self.grasp_pose(tray, s) for s in ("left", "right")}
             return [
@@ -105,9 +102,9 @@ class LiftTray(Task):
                 Waypoint(0.6, at["left"], at["right"], (0.0, 0.0)),
             ]
 
-        def lift(env: SimEnv) -> list[Waypoint]:
+        def lift(view: WorldView) -> list[Waypoint]:
             up = {}
-            tray = body_pose(env.model, env.data, "tray")
+            tray = view.object_pose("tray")
             for side in ("left", "right"):
                 target = self.grasp_pose(tray, side)
                 target[2, 3] += LIFT

@@ -4,16 +4,19 @@ Modelled on the paper's real pouring task. Two hollow mugs with a flat handle ea
 mug's handle faces the right hand, -y; the left mug's +y) stand on a table ahead; a cube lies in
 the right mug. The robot drives to the table, grasps both handles top-down, lifts, holds the left
 mug low and just behind the right one, tips the right mug backwards (about the axis through its
-handle, 135°) so the cube falls into the left mug, tips it back, puts both mugs down where they
+handle, 115°) so the cube falls into the left mug, tips it back, puts both mugs down where they
 were and lets go. Randomized from the seed: the distance to drive D ∈ [0.2, 0.45] m, each mug's
 position (±0.02 m) and yaw (±0.12 rad), and the mugs' colour pair.
 Success: the cube is inside the left mug; both mugs stand upright (tilt < 15°) on the table; no
 finger touches either mug.
+Objects observed: both mugs (frames at their bottom centres), the cube and the table (the centre
+of its top; the distance to drive is random and only the table's pose tells it). The script
+reads the drive distance from the table's pose and puts the mugs down where it picked them up.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -21,19 +24,21 @@ import numpy as np
 from mof_core import robot_model as rm
 from sim_bridge.sensors import subtree_bodies
 from sim_bridge.tasks.base import (
+    TABLE_HEIGHT,
+    TABLE_SIZE,
     Task,
+    add_table,
     bodies_in_contact,
     body_pose,
+    drive_distance,
+    drive_waypoint,
+    invert_pose,
     pose,
     set_free_body,
     tilt_angle,
     yaw_rotation,
 )
-from sim_bridge.tasks.serving import TABLE_HEIGHT, TABLE_SIZE, _table_geoms
-
-if TYPE_CHECKING:  # pragma: no cover
-    from sim_bridge.scripted import Phase, Waypoint
-    from sim_bridge.sim_env import SimEnv
+from sim_bridge.tasks.plan import Phase, Waypoint, WorldView
 
 ROBOT_CLEARANCE = 0.36
 #: Outer radius of each mug: the left (receiving) mug is the wider one.
@@ -51,11 +56,15 @@ CUBE_HALF = 0.01
 TOP_DOWN = np.diag([1.0, -1.0, -1.0])
 COLOURS = ((0.95, 0.8, 0.1, 1.0), (0.5, 0.5, 0.5, 1.0), (0.2, 0.4, 0.9, 1.0), (0.6, 0.3, 0.75, 1.0))
 COLOUR_PAIRS = ((0, 1), (0, 2), (1, 2))
-DRIVE_SPEED = 0.22
 #: Pour configuration in the base frame: the right mug's bottom centre, and the left mug's.
 POUR_RIGHT = np.array([0.56, -0.06, 1.00])
-POUR_LEFT = np.array([0.50, -0.06, 0.88])
-POUR_ANGLE = np.deg2rad(-135.0)
+#: (The left mug 14 cm below the right one's bottom: 2 cm lower than first tried, which keeps the
+#: left forearm further below the tipped right mug.)
+POUR_LEFT = np.array([0.50, -0.06, 0.86])
+#: Tip of the right mug about its back rim. Tipped further (135°; 120° on some seeds), its body
+#: swings back over the left forearm (link_left_arm_5), which holds the left mug's handle just
+#: behind it, and presses on it with 55-120 N; at 115° the cube still slides out (from ~105°).
+POUR_ANGLE = np.deg2rad(-115.0)
 
 
 def _handle_side(name: str) -> float:
@@ -67,10 +76,11 @@ class Pouring(Task):
     fixed_base: ClassVar[bool] = False
     time_limit: ClassVar[float] = 26.0
     mug_names: ClassVar[tuple[str, str]] = ("mug_left", "mug_right")
+    objects: ClassVar[tuple[str, ...]] = ("mug_left", "mug_right", "cube", "table")
 
     def build(self, spec: mujoco.MjSpec) -> None:
         table = spec.worldbody.add_body(name="table_mount", mocap=True, pos=[ROBOT_CLEARANCE + 0.4 + TABLE_SIZE[0] / 2, 0, 0])
-        _table_geoms(table, "table")
+        add_table(table, "table", (0.0, 0.0), TABLE_SIZE[0], TABLE_SIZE[1], TABLE_HEIGHT)
         for name in self.mug_names:
             body = spec.worldbody.add_body(name=name, pos=[0.6, 0.2 * _handle_side(name), TABLE_HEIGHT])
             body.add_freejoint(name=f"{name}_free")
@@ -120,11 +130,10 @@ class Pouring(Task):
         self.mug_bodies = frozenset(model.body(n).id for n in self.mug_names)
 
     def randomize(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
-        self.drive = float(rng.uniform(0.2, 0.45))
-        near_edge = ROBOT_CLEARANCE + self.drive
+        near_edge = ROBOT_CLEARANCE + float(rng.uniform(0.2, 0.45))
         data.mocap_pos[self.table_mocap] = [near_edge + TABLE_SIZE[0] / 2, 0.0, 0.0]
         pair = COLOUR_PAIRS[int(rng.integers(len(COLOUR_PAIRS)))]
-        self.rest: dict[str, np.ndarray] = {}
+        rest: dict[str, np.ndarray] = {}
         for name, colour in zip(("mug_right", "mug_left"), pair):
             for g in self.mug_geoms[name]:
                 model.geom_rgba[g] = COLOURS[colour]
@@ -132,8 +141,8 @@ class Pouring(Task):
             pos = np.array([near_edge + 0.14, side * 0.15, TABLE_HEIGHT]) + np.append(rng.uniform(-0.02, 0.02, 2), 0.0)
             rot = yaw_rotation(rng.uniform(-0.12, 0.12))
             set_free_body(model, data, name, pos + np.array([0, 0, 0.0005]), rot)
-            self.rest[name] = pose(rot, pos)
-        right = self.rest["mug_right"]
+            rest[name] = pose(rot, pos)
+        right = rest["mug_right"]
         set_free_body(model, data, "cube", right[:3, 3] + np.array([0, 0, MUG_BASE + CUBE_HALF + 0.001]), right[:3, :3])
 
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
@@ -151,15 +160,17 @@ class Pouring(Task):
     def grasp_in_mug(name: str) -> np.ndarray:
         return pose(TOP_DOWN, [0.0, _handle_side(name) * (MUG_OUTER[name] + HANDLE_REACH), GRASP_HEIGHT])
 
-    def phases(self, env: SimEnv) -> list[Phase]:
-        from sim_bridge.scripted import Waypoint
+    def phases(self) -> list[Phase]:
+        #: Where each mug stood when the grasp was planned: put_down returns it there.
+        picked: dict[str, np.ndarray] = {}
 
-        def drive(env: SimEnv) -> list[Waypoint]:
-            duration = max(2.0, 1.875 * self.drive / DRIVE_SPEED)
-            return [Waypoint(round(duration / 0.2) * 0.2, None, None, (0.0, 0.0), base_forward=self.drive)]
+        def drive(view: WorldView) -> list[Waypoint]:
+            return [drive_waypoint(drive_distance(view, ROBOT_CLEARANCE), (0.0, 0.0))]
 
-        def grasp(env: SimEnv) -> list[Waypoint]:
-            at = {n: body_pose(env.model, env.data, n) @ self.grasp_in_mug(n) for n in self.mug_names}
+        def grasp(view: WorldView) -> list[Waypoint]:
+            mugs = {n: view.object_pose(n) for n in self.mug_names}
+            picked.update(mugs)
+            at = {n: mugs[n] @ self.grasp_in_mug(n) for n in self.mug_names}
             above = {n: t.copy() for n, t in at.items()}
             lifted = {n: t.copy() for n, t in at.items()}
             for n in self.mug_names:
@@ -173,24 +184,32 @@ class Pouring(Task):
                 Waypoint(1.2, lifted["mug_left"], lifted["mug_right"], (1.0, 1.0)),
             ]
 
-        def pour(env: SimEnv) -> list[Waypoint]:
-            base = env.base_pose()
-            # Hand poses in the mugs' frames as actually grasped (DexMimicGen: object-centric).
-            held = {n: np.linalg.inv(body_pose(env.model, env.data, n)) @ env.ee_pose_world(s)
+        def held(view: WorldView) -> dict[str, np.ndarray]:
+            """Hand poses in the mugs' frames as actually grasped (DexMimicGen: object-centric)."""
+            return {n: invert_pose(view.object_pose(n)) @ view.ee_pose_world(s)
                     for n, s in (("mug_left", "left"), ("mug_right", "right"))}  # fmt: skip
+
+        def pour(view: WorldView) -> list[Waypoint]:
+            base = view.base_pose()
+            in_hand = held(view)
             left_mug = base @ pose(np.eye(3), POUR_LEFT)
             right_mug = base @ pose(np.eye(3), POUR_RIGHT)
-            left_hand = left_mug @ held["mug_left"]
+            left_hand = left_mug @ in_hand["mug_left"]
             # The pivot: the right mug's back rim (towards the robot), on the mug's x-z plane.
             pivot = right_mug @ np.array([-MUG_OUTER["mug_right"], 0.0, MUG_HEIGHT, 1.0])
             steps = []
             for frac in (0.4, 0.7, 1.0):
                 tilt = pose(_rot_y(frac * POUR_ANGLE))
                 about = pose(None, pivot[:3]) @ tilt @ pose(None, -pivot[:3])
-                steps.append(about @ right_mug @ held["mug_right"])
-            right_start = right_mug @ held["mug_right"]
+                steps.append(about @ right_mug @ in_hand["mug_right"])
+            right_start = right_mug @ in_hand["mug_right"]
+            # The right mug rises to its pour height first, so that it passes over the left
+            # mug (the two cross on the way; level, they collide with ~100 N).
+            right_now = view.object_pose("mug_right")
+            right_now[2, 3] = right_mug[2, 3]
             return [
-                Waypoint(2.4, left_hand, right_start, (1.0, 1.0)),
+                Waypoint(1.2, None, right_now @ in_hand["mug_right"], (1.0, 1.0)),
+                Waypoint(2.0, left_hand, right_start, (1.0, 1.0)),
                 Waypoint(0.8, left_hand, steps[0], (1.0, 1.0)),
                 Waypoint(0.8, left_hand, steps[1], (1.0, 1.0)),
                 # Slowly through the angle where the cube starts to slide, so it drops short.
@@ -199,14 +218,14 @@ class Pouring(Task):
                 Waypoint(1.6, left_hand, right_start, (1.0, 1.0)),
             ]
 
-        def put_down(env: SimEnv) -> list[Waypoint]:
-            held = {n: np.linalg.inv(body_pose(env.model, env.data, n)) @ env.ee_pose_world(s)
-                    for n, s in (("mug_left", "left"), ("mug_right", "right"))}  # fmt: skip
+        def put_down(view: WorldView) -> list[Waypoint]:
+            in_hand = held(view)
             at, above, retreat = {}, {}, {}
             for n in self.mug_names:
-                spot = self.rest[n].copy()
+                # Where it was picked up (in a plan previewed before the grasp: where it is).
+                spot = picked[n].copy() if n in picked else view.object_pose(n)
                 spot[2, 3] += 0.006
-                at[n] = spot @ held[n]
+                at[n] = spot @ in_hand[n]
                 above[n] = at[n].copy()
                 above[n][2, 3] += 0.10
                 retreat[n] = at[n].copy()

@@ -8,11 +8,18 @@ near edge is at x = 0.36 + D), the table's lateral offset ±0.05 m, the cup's po
 (±0.012 m) and the plate's colour.
 Success: the cup stands upright (tilt < 15°) on the table top (its bottom within 2 cm of it and
 inside the top's outline) and no finger of the right hand touches it.
+Objects observed: the cup (frame at its bottom centre), the plate (its centre) and the table (the
+centre of its top): the table is there because the distance to drive is random and a policy
+that does not see the table could not know it.
+The script reads the drive distance from the table's pose in the base frame, places the cup
+0.20 m right of the base's midline (the presented plate reaches 0.105 m right of it, so the cup
+goes down clear of the rim) and holds the presented plate still for a moment before it plans
+the grasp (a grasp planned while the plate still sways aims at a cup that then moves).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -20,21 +27,22 @@ import numpy as np
 from mof_core import robot_model as rm
 from sim_bridge.sensors import subtree_bodies
 from sim_bridge.tasks.base import (
+    TABLE_HEIGHT,
+    TABLE_SIZE,
     Task,
+    add_table,
     bodies_in_contact,
     body_pose,
+    drive_distance,
+    drive_waypoint,
+    invert_pose,
     pose,
     set_finger_opening,
     set_free_body,
     tilt_angle,
 )
+from sim_bridge.tasks.plan import Phase, Waypoint, WorldView, hold_phase
 
-if TYPE_CHECKING:  # pragma: no cover
-    from sim_bridge.scripted import Phase
-    from sim_bridge.sim_env import SimEnv
-
-TABLE_HEIGHT = 0.75
-TABLE_SIZE = (0.6, 1.0)
 ROBOT_CLEARANCE = 0.36
 PLATE_RADIUS = 0.12
 PLATE_HALF_HEIGHT = 0.005
@@ -59,19 +67,25 @@ CUP_HALF_HEIGHT = 0.04
 CUP_GRASP_HEIGHT = 2 * CUP_HALF_HEIGHT - 0.025
 TOP_DOWN = np.diag([1.0, -1.0, -1.0])
 PLATE_COLOURS = ((0.55, 0.3, 0.7, 1.0), (0.2, 0.4, 0.85, 1.0), (0.95, 0.93, 0.85, 1.0))
-#: Peak base speed (m/s) of the scripted drive (the wheels allow 0.314).
-DRIVE_SPEED = 0.22
+#: Where the cup goes down: base-frame y, and how far past the table's near edge.
+PLACE_Y = -0.20
+PLACE_PAST_EDGE = 0.2
+#: Base-frame height of the right tool centre while the left hand presents the plate.
+RAISED_Z = 1.05
+#: How long the presented plate is held still before the cup grasp is planned (s).
+SETTLE = 1.0
 
 
 class Serving(Task):
     name: ClassVar[str] = "serving"
     fixed_base: ClassVar[bool] = False
-    time_limit: ClassVar[float] = 20.0
+    time_limit: ClassVar[float] = 21.0
     initial_gripper: ClassVar[tuple[float, float]] = (TAB_CLOSURE, 0.0)
+    objects: ClassVar[tuple[str, ...]] = ("cup", "plate", "table")
 
     def build(self, spec: mujoco.MjSpec) -> None:
         body = spec.worldbody.add_body(name="table_mount", mocap=True, pos=[ROBOT_CLEARANCE + 0.4 + TABLE_SIZE[0] / 2, 0, 0])
-        _table_geoms(body, "table")
+        add_table(body, "table", (0.0, 0.0), TABLE_SIZE[0], TABLE_SIZE[1], TABLE_HEIGHT)
         # The plate rides in the left hand: a body fixed to link_left_arm_6 (the real task's
         # plate rests on the hand) whose rim tab sits between the closed left fingers; what
         # must stay balanced is the cup standing on it.
@@ -104,10 +118,9 @@ class Serving(Task):
         self.plate_geom = model.geom("plate_disc").id
 
     def randomize(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
-        self.drive = float(rng.uniform(0.25, 0.6))
+        drive = float(rng.uniform(0.25, 0.6))
         table_y = float(rng.uniform(-0.05, 0.05))
-        self.table_centre = np.array([ROBOT_CLEARANCE + self.drive + TABLE_SIZE[0] / 2, table_y, 0.0])
-        data.mocap_pos[self.table_mocap] = self.table_centre
+        data.mocap_pos[self.table_mocap] = [ROBOT_CLEARANCE + drive + TABLE_SIZE[0] / 2, table_y, 0.0]
         model.geom_rgba[self.plate_geom] = PLATE_COLOURS[int(rng.integers(len(PLATE_COLOURS)))]
         mujoco.mj_kinematics(model, data)
         plate = body_pose(model, data, "plate")
@@ -128,26 +141,23 @@ class Serving(Task):
         released = not bodies_in_contact(model, data, self.cup_bodies, self.right_hand)
         return bool(upright and on_table and inside and released)
 
-    def phases(self, env: SimEnv) -> list[Phase]:
-        from sim_bridge.scripted import Waypoint
+    def phases(self) -> list[Phase]:
+        def drive(view: WorldView) -> list[Waypoint]:
+            return [drive_waypoint(drive_distance(view, ROBOT_CLEARANCE), (TAB_CLOSURE, 0.0))]
 
-        def drive(env: SimEnv) -> list[Waypoint]:
-            duration = max(2.0, 1.875 * self.drive / DRIVE_SPEED)
-            return [Waypoint(round(duration / 0.2) * 0.2, None, None, (TAB_CLOSURE, 0.0), base_forward=self.drive)]
-
-        def present(env: SimEnv) -> list[Waypoint]:
+        def present(view: WorldView) -> list[Waypoint]:
             # Bimanual hand-over: the left hand brings the plate towards the body's midline
-            # while the right hand rises clear of it.
-            base = env.base_pose()
-            left = env.ee_pose_world("left")
-            left_in_base = np.linalg.inv(base) @ left
+            # while the right hand rises clear of it (targets in the base frame, so that a
+            # phase resolved a little late aims at the same place).
+            base = view.base_pose()
+            left_in_base = invert_pose(base) @ view.ee_pose_world("left")
             left_in_base[1, 3] = PRESENT_Y
-            raised = env.ee_pose_world("right")
-            raised[2, 3] += 0.12
-            return [Waypoint(2.0, base @ left_in_base, raised, (TAB_CLOSURE, 0.0))]
+            raised = invert_pose(base) @ view.ee_pose_world("right")
+            raised[2, 3] = RAISED_Z
+            return [Waypoint(2.0, base @ left_in_base, base @ raised, (TAB_CLOSURE, 0.0))]
 
-        def grasp(env: SimEnv) -> list[Waypoint]:
-            cup = body_pose(env.model, env.data, "cup")
+        def grasp(view: WorldView) -> list[Waypoint]:
+            cup = view.object_pose("cup")
             at = pose(TOP_DOWN, cup[:3, 3] + np.array([0.0, 0.0, CUP_GRASP_HEIGHT]))
             above = at.copy()
             above[2, 3] += 0.08
@@ -161,11 +171,12 @@ class Serving(Task):
                 Waypoint(1.2, None, lifted, (TAB_CLOSURE, 1.0)),
             ]
 
-        def place(env: SimEnv) -> list[Waypoint]:
-            base = env.base_pose()
-            # A spot on the table 0.2 m past its near edge, in front of the right hand.
-            near_edge = self.table_centre[0] - TABLE_SIZE[0] / 2
-            spot = np.array([near_edge + 0.2, base[1, 3] - 0.12, TABLE_HEIGHT])
+        def place(view: WorldView) -> list[Waypoint]:
+            base = view.base_pose()
+            # A spot on the table PLACE_PAST_EDGE past its near edge, right of the plate.
+            table_in_base = invert_pose(base) @ view.object_pose("table")
+            near_edge = table_in_base[0, 3] - TABLE_SIZE[0] / 2
+            spot = (base @ np.array([near_edge + PLACE_PAST_EDGE, PLACE_Y, table_in_base[2, 3], 1.0]))[:3]
             at = pose(TOP_DOWN, spot + np.array([0.0, 0.0, CUP_GRASP_HEIGHT + 0.008]))
             above = at.copy()
             above[2, 3] += 0.06
@@ -173,7 +184,7 @@ class Serving(Task):
             retreat[2, 3] += 0.12
             # Over to the spot at carrying height first (clear of the plate), then down.
             over = above.copy()
-            over[2, 3] = env.ee_pose_world("right")[2, 3]
+            over[2, 3] = view.ee_pose_world("right")[2, 3]
             return [
                 Waypoint(2.0, None, over, (TAB_CLOSURE, 1.0)),
                 Waypoint(1.2, None, above, (TAB_CLOSURE, 1.0)),
@@ -182,21 +193,4 @@ class Serving(Task):
                 Waypoint(1.2, None, retreat, (TAB_CLOSURE, 0.0)),
             ]
 
-        return [drive, present, grasp, place]
-
-
-def _table_geoms(body: mujoco.MjsBody, name: str) -> None:
-    """Top slab and legs of a table centred on ``body`` (whose origin is on the floor)."""
-    thickness = 0.04
-    body.add_geom(
-        name=f"{name}_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[TABLE_SIZE[0] / 2, TABLE_SIZE[1] / 2, thickness / 2],
-        pos=[0, 0, TABLE_HEIGHT - thickness / 2], rgba=[0.55, 0.4, 0.25, 1.0], friction=[1.0, 0.005, 0.0001],
-    )  # fmt: skip
-    leg_h = (TABLE_HEIGHT - thickness) / 2
-    for sx in (-1, 1):
-        for sy in (-1, 1):
-            body.add_geom(
-                type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, leg_h],
-                pos=[sx * (TABLE_SIZE[0] / 2 - 0.03), sy * (TABLE_SIZE[1] / 2 - 0.03), leg_h], rgba=[0.3, 0.2, 0.1, 1.0],
-            )  # fmt: skip
-
+        return [drive, present, hold_phase(SETTLE, (TAB_CLOSURE, 0.0)), grasp, place]

@@ -21,6 +21,11 @@ def test_geometry_from_the_model(drive: DifferentialDrive) -> None:
     assert drive.wheel_radius == rm.WHEEL_RADIUS and drive.wheel_separation == rm.WHEEL_SEPARATION
     assert drive.axle_centre == pytest.approx((0.228, 0.0))
     assert drive.wheel_signs == (-1.0, -1.0)  # both axes are -y: a positive rate drives backwards
+    # the constants the model-free drive is built from are the model's
+    nominal = DifferentialDrive.rby1()
+    assert nominal.axle_centre == pytest.approx(drive.axle_centre, abs=1e-9)
+    assert nominal.wheel_signs == drive.wheel_signs
+    assert np.allclose(nominal.wheel_matrix, drive.wheel_matrix) and np.allclose(nominal.twist_matrix, drive.twist_matrix)
 
 
 def test_inverse_round_trip(drive: DifferentialDrive) -> None:

@@ -95,6 +95,52 @@ def test_targets_are_anchored_in_odom_at_the_chunk_stamp() -> None:
     np.testing.assert_allclose(controller.queue.positions[-1, 0], (P_stamp @ target)[:3, 3], atol=1e-6)
 
 
+def test_a_chunk_ahead_of_late_odometry_waits_for_it_and_is_anchored_at_its_stamp() -> None:
+    """The odometry stream lags the policy's (a loaded robot computer): a chunk stamped at t_s
+    arrives while the newest odometry is from 0.2 s before t_s. It must not be refused (which held
+    the robot for a whole replan period in `mof sim`): the current chunk goes on, and the new one
+    is anchored with the odometry *at its stamp* once that arrives — not with the older pose."""
+    controller, _ = make(ControllerConfig(inputs=dataclasses.replace(ControllerConfig().inputs, require_wrench=False)))
+    left, right = ee_poses(pinocchio_model(), home_positions())
+
+    def pose_at(t: float) -> np.ndarray:
+        return planar_pose(0.1 * t, 0.05 * t, 0.2 * t)
+
+    for t in np.round(np.arange(0.0, 1.01, 0.01), 2):
+        controller.set_odom(float(t), pose_at(float(t)))
+    controller.set_joint_state(1.0, STATE_JOINTS, home_positions())
+    assert controller.submit_chunk(chunk_from_poses(0.9, lambda i: (left, right)), 1.0) == ""
+    assert controller.step(1.0).status.mode == TRACKING
+    first = controller.queue.positions[0, 0].copy()
+    target = translated(left, np.array([0.03, 0.0, 0.0]))
+    stamp = 1.2  # odometry is in up to 1.0 only
+    assert controller.submit_chunk(chunk_from_poses(stamp, lambda i: (target, right)), 1.2) == ""
+    # Not yet anchored: the previous chunk is still what the robot tracks.
+    np.testing.assert_allclose(controller.queue.positions[0, 0], first)
+    for t in np.round(np.arange(1.01, 1.21, 0.01), 2):
+        controller.set_odom(float(t), pose_at(float(t)))
+    controller.set_joint_state(1.21, STATE_JOINTS, home_positions())
+    out = controller.step(1.21)
+    assert out.status.mode == TRACKING, out.status.reason
+    np.testing.assert_allclose(controller.queue.positions[0, 0], (pose_at(stamp) @ target)[:3, 3], atol=1e-6)
+
+
+def test_a_chunk_whose_odometry_never_comes_is_refused_after_the_chunk_timeout() -> None:
+    # A long odometry timeout, so that the refusal is what the status reports (a stale stream
+    # holds first otherwise).
+    inputs = dataclasses.replace(ControllerConfig().inputs, require_wrench=False, odom_timeout_s=30.0)
+    controller, _ = make(ControllerConfig(inputs=inputs))
+    left, right = ee_poses(pinocchio_model(), home_positions())
+    controller.set_odom(0.0, planar_pose(0.0, 0.0, 0.0))
+    assert controller.submit_chunk(chunk_from_poses(0.3, lambda i: (left, right)), 0.3) == ""
+    timeout = controller.config.scheduler.chunk_timeout_s
+    now = 0.3 + timeout + 0.01
+    controller.set_joint_state(now, STATE_JOINTS, home_positions())
+    out = controller.step(now)
+    assert out.status.mode == HOLDING and "no odometry at its stamp" in out.status.reason, out.status.reason
+    assert not out.velocity.any()
+
+
 def test_a_chunk_outside_the_odometry_history_is_refused() -> None:
     inputs = dataclasses.replace(ControllerConfig().inputs, odom_history_s=0.5)
     controller, robot = make(dataclasses.replace(ControllerConfig(), inputs=inputs))

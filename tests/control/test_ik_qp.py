@@ -50,7 +50,9 @@ def pink_problem(model: pin.Model, cfg: IKConfig, q: np.ndarray, tp: np.ndarray,
         q_nominal[joint.idx_q] = nominal[name]
     posture = PostureTask(cost=cost, gain=cfg.posture_gain)
     posture.set_target(q_nominal)
-    base = FrameTask("base", position_cost=cfg.base_translation_weight, orientation_cost=cfg.base_rotation_weight)
+    # The paper's base weights penalize the base's displacement per cycle in a velocity-space
+    # objective: pink's FrameTask on the displacement carries them times dt (ik_qp, "Units").
+    base = FrameTask("base", position_cost=cfg.base_translation_weight * DT, orientation_cost=cfg.base_rotation_weight * DT)
     base.set_target(conf.get_transform_frame_to_world("base"))
     tasks += [posture, DampingTask(cost=cfg.joint_regularization_weight), base]
     return pink.build_ik(conf, tasks, DT, damping=cfg.damping, limits=[])

@@ -24,6 +24,7 @@ class EmptyScene(Task):
     name = "empty"
     fixed_base = False
     time_limit = 10.0
+    objects = ()
 
     def build(self, spec) -> None:  # type: ignore[no-untyped-def]
         pass

@@ -57,6 +57,9 @@ def make_batch(
         "base_pose": torch.tensor(random_poses(rng, n * t, spread=2.0, centre=(0, 0, 0)).reshape(n, t, 4, 4), dtype=dtype),
         "joint_pos": torch.tensor(rng.normal(size=(n, t, config.joint_pos_dim)), dtype=dtype),
     }
+    for obj in config.objects:
+        batch[f"objects/{obj}"] = torch.tensor(random_poses(rng, n * t, spread=0.3, centre=(0.6, -0.2, 0.8)).reshape(n, t, 4, 4),
+                                               dtype=dtype)
     for cam in config.vision.cameras:
         h, w = image_size if cam.crop is None or cam.crop[0] <= image_size[0] else cam.crop
         batch[f"images/{cam.name}"] = torch.tensor(rng.integers(0, 256, size=(n, t, h, w, 3)), dtype=torch.uint8)

@@ -87,14 +87,41 @@ def test_moe_dp_mixes_the_conditioning_and_denoises_in_one_frame() -> None:
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_every_variant_builds_trains_and_samples(variant: str) -> None:
+    # Five Adam steps on one batch with the noise and timesteps held fixed (the same generator
+    # seed each time): the objective is then a fixed function of the weights, so it must go down,
+    # every parameter must have been reached by the gradient (a module cut off from the loss,
+    # e.g. a router whose weights are detached, stays bit-identical), and the samples must move.
     cfg = preset("tiny", variant)
     policy = ready(cfg)
-    batch = make_batch(cfg, 2)
+    batch = make_batch(cfg, 4)
+
+    def losses() -> dict[str, torch.Tensor]:
+        return policy.compute_loss(batch, generator=torch.Generator().manual_seed(3))
+
+    def sample() -> torch.Tensor:
+        return policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(4)).actions
+
     with torch.no_grad():
-        losses = policy.compute_loss(batch)
-    assert all(bool(torch.isfinite(v)) for v in losses.values())
-    out = policy.predict_action(obs_of(batch))
-    assert out.actions.shape == (2, cfg.horizon, 20) and bool(torch.isfinite(out.actions).all())
+        first = losses()
+    assert all(bool(torch.isfinite(v)) for v in first.values())
+    assert (float(first["loss_aux"]) == 0.0) == (cfg.lambda_aux == 0.0)
+    before_actions = sample()
+    assert before_actions.shape == (4, cfg.horizon, 20) and bool(torch.isfinite(before_actions).all())
+    params = dict(policy.named_parameters())
+    before = {name: p.detach().clone() for name, p in params.items()}
+    optimizer = torch.optim.Adam(params.values(), lr=1e-3)
+    policy.train()
+    for _ in range(5):
+        optimizer.zero_grad()
+        losses()["loss"].backward()
+        optimizer.step()
+    with torch.no_grad():
+        last = losses()
+    assert float(last["loss"]) < 0.99 * float(first["loss"])
+    untrained = [name for name, p in params.items() if torch.equal(p.detach(), before[name])]
+    assert untrained == []
+    after_actions = sample()
+    assert bool(torch.isfinite(after_actions).all()) and (after_actions - before_actions).abs().max() > 1e-4
 
 
 def test_ablation_switches_change_what_they_name() -> None:

@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from mof_core.models import skinny_gemm
-from mof_core.models.batched import StackedUnet1D, VmapExperts, _ConvTranspose, loop_unet
+from mof_core.models.batched import StackedDiT, StackedUnet1D, _ConvTranspose, _Source, loop_unet
 from mof_core.models.dit import DiTDenoiser
 from mof_core.models.unet1d import ConditionalUnet1D
 
@@ -97,7 +97,7 @@ def test_conv_transpose_overlap_add_equals_torch() -> None:
     convs = [nn.ConvTranspose1d(8, 6, 4, 2, 1) for _ in range(2)]
     x = torch.randn(2, 3, 5, 8)  # (E, B, T, C)
     with torch.no_grad():
-        out = _ConvTranspose(convs)(x)
+        out = _ConvTranspose(convs, _Source(alias=True))(x)
         for e in range(2):
             ref = convs[e](x[e].transpose(1, 2)).transpose(1, 2)
             assert (out[e] - ref).abs().max() <= 1e-5
@@ -122,32 +122,63 @@ def test_batched_linear_kernel_equals_torch(shape: tuple[int, int, int, int], mo
         skinny_gemm.batched_linear(x, w[:, :, :-1] if k > 1 else torch.randn(e, o, 2), b)
 
 
+@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (3, 5, 7, 519), (2, 4, 1027, 515), (4, 16, 33, 1024), (2, 13, 5, 700), (2, 6, 8, 33)])
+def test_batched_linear_bf16_kernel_equals_torch(shape: tuple[int, int, int, int], monkeypatch: pytest.MonkeyPatch) -> None:
+    # bf16 weights: both paths round X to bf16 and accumulate in fp32; only the sum order differs
+    e, n, o, k = shape
+    monkeypatch.setattr(skinny_gemm, "MIN_REDUCTION", 1)
+    monkeypatch.setattr(skinny_gemm, "MAX_ROWS", 64)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(e, n, k, generator=g)
+    w, b = torch.randn(e, o, k, generator=g).bfloat16(), torch.randn(e, o, generator=g).bfloat16()
+    with torch.no_grad():
+        ref = torch.baddbmm(b.float()[:, None], x.bfloat16().float(), w.float().transpose(1, 2))  # exact products
+        for bias in (b, None):
+            out = skinny_gemm.batched_linear(x, w, bias)
+            assert out.dtype == torch.float32 and out.shape == (e, n, o)
+            want = ref if bias is not None else ref - b.float()[:, None]
+            assert (out - want).abs().max() <= 1e-5 * (float(want.abs().max()) + 1.0)
+        # and the fallback (torch) path agrees with the kernel to bf16 output rounding
+        fallback = skinny_gemm.batched_linear_bf16_torch(x, w, b)
+        assert (fallback - ref).abs().max() <= 1e-2 * (float(ref.abs().max()) + 1.0)
+
+
+def test_stacked_bf16_is_close_to_the_fp32_loop_and_stores_bf16() -> None:
+    nets = experts()
+    stacked = StackedUnet1D(nets)
+    x, c = torch.randn(4, 2, 16, 20), torch.randn(4, 2, 24)
+    with torch.no_grad():
+        ref = loop_unet(nets, x, 7, c)
+        stacked.bind(torch.bfloat16)
+        assert all(p.dtype == torch.bfloat16 for n in nets for p in n.parameters())
+        assert stacked.stacked_bytes() == sum(p.numel() * 2 for n in nets for p in n.parameters())
+        out = stacked(x, 7, c)
+        assert out.dtype == torch.float32
+        rel = float((out - ref).abs().max() / ref.abs().max())
+        assert 0 < rel <= 0.03
+        assert float((loop_unet(nets, x, 7, c) - ref).abs().max() / ref.abs().max()) <= 0.03  # autocast loop
+
+
+def test_stacked_dit_shares_the_experts_storage() -> None:
+    torch.manual_seed(0)
+    nets = [DiTDenoiser(23, 10, horizon=8, d_model=32, n_layers=2, n_heads=4) for _ in range(3)]
+    stacked = StackedDiT(nets)
+    with torch.no_grad():
+        stacked(torch.randn(3, 1, 8, 23), 4, torch.randn(3, 1, 10))
+    storages = {t.untyped_storage().data_ptr() for t in stacked._stacked}
+    assert all(p.untyped_storage().data_ptr() in storages for n in nets for p in n.parameters())
+    assert stacked.stacked_bytes() == sum(p.numel() * 4 for n in nets for p in n.parameters())
+
+
 def test_kernel_is_built_on_this_machine() -> None:
     # the CI machine has a C compiler and AVX-512: the fast path must actually run there
     available, why = skinny_gemm.kernel_available()
     if not skinny_gemm._cpu_has_avx512():
         pytest.skip("no AVX-512 on this CPU: the torch path is used (" + why + ")")
     assert available, why
-
-
-def test_vmap_experts_equal_loop_for_dit() -> None:
-    torch.manual_seed(0)
-    nets = [DiTDenoiser(20, 10, horizon=8, d_model=32, n_layers=2, n_heads=4) for _ in range(3)]
-    with torch.no_grad():  # adaLN-Zero starts at ε̂ = 0: move off it
-        for n in nets:
-            for p in n.parameters():
-                p.add_(torch.randn_like(p) * 0.1)
-    ex = VmapExperts(nets)
-    x, c = torch.randn(3, 2, 8, 20), torch.randn(3, 2, 10)
-    k = torch.tensor([3, 8])
-    with torch.no_grad():
-        ref = loop_unet(nets, x, k, c)
-        out = ex(x, k, c, in_dims=(0, None, 0))
-    assert ref.abs().max() > 0.1
-    assert (out - ref).abs().max() <= 1e-4
-    out = ex(x, k, c, in_dims=(0, None, 0))  # with autograd: gradients reach every expert
-    out.square().mean().backward()
-    assert all(n.output_proj.weight.grad is not None and n.output_proj.weight.grad.abs().sum() > 0 for n in nets)
+    if "avx512_bf16" in open("/proc/cpuinfo").read():
+        available, why = skinny_gemm.kernel_available_bf16()
+        assert available, why
 
 
 def test_experts_must_share_an_architecture() -> None:
@@ -166,7 +197,7 @@ def test_policy_benchmark_command_reports_both_paths(capsys: pytest.CaptureFixtu
 
     from mof_core.cli import main
 
-    assert main(["bench", "policy", "--config", "tiny", "--repeats", "1", "--warmup", "0", "--threads", "1", "--json"]) == 0
+    assert main(["bench", "policy", "--config", "tiny", "--repeats", "1", "--warmup", "0", "--threads", "1", "--no-memory", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     tiny = report["configs"]["tiny"]
     for path in ("naive_loop", "batched", "dp_single"):
@@ -176,8 +207,6 @@ def test_policy_benchmark_command_reports_both_paths(capsys: pytest.CaptureFixtu
 
 
 def test_stacked_dit_equals_loop_with_and_without_autograd() -> None:
-    from mof_core.models.batched import StackedDiT
-
     torch.manual_seed(0)
     nets = [DiTDenoiser(23, 10, horizon=8, d_model=32, n_layers=2, n_heads=4) for _ in range(3)]
     with torch.no_grad():

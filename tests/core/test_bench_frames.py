@@ -22,4 +22,8 @@ def test_bench_frames_reports_every_figure(capsys) -> None:  # type: ignore[no-u
     for key in ("per_step_normalized_us", "per_step_planned_us", "per_step_raw_us", "unet_forward_us"):
         assert out[key] > 0
     assert out["unet_params"] > 10_000_000  # the paper configuration, not a toy denoiser
-    assert abs(out["ratio"] - out["per_step_normalized_us"] / out["unet_forward_us"]) < 1e-3
+    # what is timed is the frame change: the planned path equals the direct one and each expert's
+    # state goes back to the canonical chunk (a plan that skipped the inverse, or a timed function
+    # that did not transform, fails here)
+    assert out["planned_vs_normalized_max_abs"] < 1e-5
+    assert out["round_trip_max_abs"] < 1e-4

@@ -16,7 +16,7 @@ import torch
 from mof_core.data.sampler import SequenceSampler
 from mof_core.data.store import EpisodeStore
 from mof_core.data.synthetic import Fig1DatasetConfig, make_fig1_store
-from mof_core.train.checkpoint import MODEL_FILE, OPTIMIZER_FILE, load_checkpoint, load_policy
+from mof_core.train.checkpoint import MODEL_FILE, OPTIMIZER_FILE, config_sha256, load_checkpoint, load_policy
 from mof_core.train.config import load_run_config
 from mof_core.train.loop import train
 from mof_core.train.setup import prepare_training
@@ -140,11 +140,55 @@ def test_config_that_does_not_match_the_weights_is_refused(checkpoint: Path, tmp
     ckpt = _copy(checkpoint, tmp_path)
     config = json.loads((ckpt / "config.json").read_text())
     config["run"]["policy"]["unet"]["down_dims"] = [16, 32, 128]
+    config["config_sha256"] = config_sha256(config)  # re-sealed: the weight check is what is tested
     (ckpt / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="shape mismatch"):
         load_policy(ckpt)
     config["run"]["policy"]["unet"]["down_dims"] = [16, 32, 64]
     config["run"]["policy"]["weighting"] = "uniform"  # no router: the file has tensors the policy lacks
+    config["config_sha256"] = config_sha256(config)
     (ckpt / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="unexpected"):
         load_policy(ckpt)
+
+
+def test_edited_config_is_refused_but_reformatting_is_not(checkpoint: Path, tmp_path: Path) -> None:
+    """config.json is covered by its own sha256: a changed value (horizon 16 → 32) is refused."""
+    ckpt = _copy(checkpoint, tmp_path)
+    config = json.loads((ckpt / "config.json").read_text())
+    (ckpt / "config.json").write_text(json.dumps(config, indent=4))  # same content, other bytes: loads
+    assert load_policy(ckpt).config.horizon == config["run"]["policy"]["horizon"]
+    config["run"]["policy"]["horizon"] *= 2
+    (ckpt / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
+    with pytest.raises(ValueError, match=r"config\.json was edited or is corrupt \(sha256"):
+        load_policy(ckpt)
+    del config["config_sha256"]
+    (ckpt / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match=r"config\.json records no sha256 of itself"):
+        load_policy(ckpt)
+
+
+
+def test_a_checkpoint_trained_with_objects_declares_and_requires_them(store: EpisodeStore, tmp_path: Path) -> None:
+    # A store with one object (its pose: a rigid transform that moves with the episode), a run
+    # with policy.objects=["tray"]: the checkpoint's config carries the objects, the loaded policy
+    # normalizes them with its normalizer, and an observation without them is refused by name.
+    with_objects = EpisodeStore.create(tmp_path / "objects.zarr", store.layout, cameras=(), objects=("tray",))
+    for i in range(store.n_episodes):
+        ep = store.episode(i)
+        tray = ep["ee_right"].copy()
+        tray[:, :3, 3] += np.array([0.2, 0.0, -0.1], dtype=np.float32)
+        with_objects.add_episode({**ep, "objects/tray": tray}, seed=i)
+    run = load_run_config("tiny:mof_moe", [*OVERRIDES, "train.steps=2", 'policy.objects=["tray"]'])
+    setup = prepare_training(run, with_objects, progress=False)
+    result = train(setup.policy, setup.sampler, setup.normalizer, run, tmp_path / "run", progress=False)
+    assert result.checkpoint is not None
+    policy = load_policy(result.checkpoint, "cpu")
+    assert policy.config.objects == ("tray",) and policy.obs_encoder.normalizer == policy.normalizer
+    obs = _obs(with_objects, policy)
+    assert "objects/tray" in obs
+    assert policy.predict_action(obs).actions.shape[1:] == (policy.config.horizon, 20)
+    with pytest.raises(ValueError, match="missing 'objects/tray'"):
+        policy.predict_action({k: v for k, v in obs.items() if k != "objects/tray"})
+    with pytest.raises(ValueError, match=r"lacks the observation keys \['objects/tray'\]"):
+        prepare_training(run, store, progress=False)  # a store without the object

@@ -295,15 +295,18 @@ def test_express_proprio_in_each_frame() -> None:
     out = fr.express_proprio("left", ee_l, ee_r, grip, base, head)
     np.testing.assert_allclose(out["ee_left"][:, -1], np.broadcast_to(np.eye(4), (B, 4, 4)), atol=1e-12)
     Tl = np.linalg.inv(ee_l[:, -1])
-    np.testing.assert_allclose(out["ee_right"], Tl[:, None] @ ee_r, atol=1e-10)
+    A = np.linalg.inv(base[:, -1:]) @ base  # each step's base frame in the newest one
+    np.testing.assert_allclose(out["ee_right"], Tl[:, None] @ A @ ee_r, atol=1e-10)
     np.testing.assert_allclose(out["base_pose"][:, -1], Tl, atol=1e-10)  # newest base motion is the identity
     np.testing.assert_allclose(out["base_pose"][:, 0], Tl @ np.linalg.inv(base[:, -1]) @ base[:, 0], atol=1e-10)
-    np.testing.assert_allclose(out["head_pose"], Tl[:, None] @ head, atol=1e-10)
+    np.testing.assert_allclose(out["head_pose"], Tl[:, None] @ A @ head, atol=1e-10)
+    no_odom = fr.express_proprio("left", ee_l, ee_r)  # without odometry the base is taken as fixed
+    np.testing.assert_allclose(no_odom["ee_right"], Tl[:, None] @ ee_r, atol=1e-10)
     np.testing.assert_array_equal(out["gripper"], grip)
     for m in ("base", "base_rel", "rel_traj"):  # App. B.2: these share the base-frame features
         o = fr.express_proprio(m, ee_l, ee_r)
         np.testing.assert_allclose(o["ee_left"], ee_l, atol=1e-12)
-    o = fr.express_proprio("rel_traj", ee_l, ee_r, proprio_frame="left")
+    o = fr.express_proprio("rel_traj", ee_l, ee_r, base_pose=base, proprio_frame="left")
     np.testing.assert_allclose(o["ee_right"], out["ee_right"], atol=1e-12)
     vec = fr.proprio_vector(out, ("ee_left", "ee_right", "gripper", "base_pose"))
     assert vec.shape == (B, To, 9 + 9 + 2 + 9)
@@ -376,3 +379,62 @@ def test_bad_input_raises_clear_errors() -> None:
         fr.express_proprio("left", ee[None], ee[None], proprio_frame="rel_traj")
     with pytest.raises(KeyError, match="no 'base_pose'"):
         fr.proprio_vector(fr.express_proprio("left", ee[None], ee[None]), ("base_pose",))
+
+
+# ------------------------------------------------------------------ moving base, objects
+def _se3(yaw: float, t: tuple[float, float, float]) -> np.ndarray:
+    P = np.eye(4)
+    P[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+    P[:3, 3] = t
+    return P
+
+
+def test_world_fixed_ee_and_object_show_no_motion_while_the_base_moves() -> None:
+    # The base drives 10 cm and turns 5° between the two observation steps; the EEs and an object
+    # stay put in the world. Each step's poses are in that step's own base frame (as stored).
+    rng = np.random.default_rng(21)
+    base = np.stack([_se3(0.3, (1.0, 2.0, 0.0)), _se3(0.3 + np.deg2rad(5.0), (1.0 + 0.1 * np.cos(0.3), 2.0 + 0.1 * np.sin(0.3), 0.0))])
+    world_l, world_r, world_obj = random_poses(rng, 3)
+    in_step_base = lambda W: np.stack([np.linalg.inv(b) @ W for b in base])  # noqa: E731
+    ee_l, ee_r, obj = in_step_base(world_l), in_step_base(world_r), in_step_base(world_obj)
+    for m in fr.FRAME_NAMES:
+        out = fr.express_proprio(m, ee_l, ee_r, base_pose=base)
+        for k in ("ee_left", "ee_right"):
+            np.testing.assert_allclose(out[k][0], out[k][1], atol=1e-12)
+    aligned_obj = fr.base_motion_to_newest(base) @ obj
+    np.testing.assert_allclose(aligned_obj[0], aligned_obj[1], atol=1e-12)
+    # without the odometry the same history would show the base's motion as arm motion
+    blind = fr.express_proprio("base", ee_l, ee_r)["ee_left"]
+    shift = np.linalg.norm(blind[0, :3, 3] - blind[1, :3, 3])
+    angle = np.rad2deg(Rotation.from_matrix(blind[0, :3, :3].T @ blind[1, :3, :3]).magnitude())
+    assert shift > 0.05 and abs(angle - 5.0) < 1e-9
+
+
+@pytest.mark.parametrize("frame", fr.FRAME_NAMES)
+def test_express_objects_agrees_with_pinocchio(frame: str) -> None:
+    rng = np.random.default_rng(22)
+    B, K = 4, 3
+    ee_l, ee_r, objects = random_poses(rng, B), random_poses(rng, B), random_poses(rng, B, K)
+    got = fr.express_objects(frame, ee_l, ee_r, objects)
+    assert got.shape == (B, 2, K, 4, 4)
+    for b in range(B):
+        hands = (pin.SE3(ee_l[b]), pin.SE3(ee_r[b]))
+        for a in range(2):
+            if frame == "base":
+                view = pin.SE3.Identity()
+            elif frame in ("left", "right"):
+                view = hands[0 if frame == "left" else 1].inverse()
+            elif frame == "base_rel":
+                view = pin.SE3(np.eye(3), -hands[a].translation)
+            else:  # rel_traj
+                view = hands[a].inverse()
+            for k in range(K):
+                np.testing.assert_allclose(got[b, a, k], (view * pin.SE3(objects[b, k])).homogeneous, atol=1e-12)
+    tgot = fr.express_objects(frame, torch.tensor(ee_l), torch.tensor(ee_r), torch.tensor(objects))
+    np.testing.assert_allclose(tgot.numpy(), got, atol=1e-12)
+    with pytest.raises(ValueError, match="objects must have shape"):
+        fr.express_objects(frame, ee_l, ee_r, objects[:2])
+    bad = objects.copy()
+    bad[0, 0, 0, 0] = 2.0
+    with pytest.raises(ValueError, match="objects is not rigid"):
+        fr.express_objects(frame, ee_l, ee_r, bad)

@@ -40,8 +40,14 @@ def test_api_shapes_modes_and_loss_decomposition() -> None:
     with torch.no_grad():
         losses = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
     assert set(losses) == {"loss", "loss_mix", "loss_aux"}
-    assert torch.allclose(losses["loss"], losses["loss_mix"] + cfg.lambda_aux * losses["loss_aux"])
-    assert float(losses["loss_aux"]) > 0
+    assert float(losses["loss_aux"]) > 0 and float(losses["loss_mix"]) > 0
+    # λ is the weight of L_aux: the same weights with 3λ add 2λ·L_aux, and L_mix does not move
+    tripled = ready(cfg.replace(lambda_aux=3 * cfg.lambda_aux))
+    tripled.load_state_dict(policy.state_dict())
+    with torch.no_grad():
+        losses3 = tripled.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(losses3["loss_mix"], losses["loss_mix"]) and torch.allclose(losses3["loss_aux"], losses["loss_aux"])
+    assert torch.allclose(losses3["loss"] - losses["loss"], 2 * cfg.lambda_aux * losses["loss_aux"], rtol=1e-5)
     out = policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(0))
     assert isinstance(out, PolicyOutput)
     assert out.actions.shape == (6, cfg.horizon, 20) and out.actions.dtype == torch.float32
@@ -50,13 +56,56 @@ def test_api_shapes_modes_and_loss_decomposition() -> None:
     assert out.expert_names == ("base_rel", "left", "right", "rel_traj") and out.mode == "router"
     assert policy.expert_names == out.expert_names and policy.layout == ActionLayout.bimanual()
     assert policy.config.obs_keys == ("ee_left", "ee_right", "gripper", "base_pose")
-    # a fresh router is uniform (zero-initialised head) and the ensemble is uniform by definition
-    assert torch.allclose(out.router_weights, torch.full_like(out.router_weights, 0.25))
+    # a trained (here: perturbed) router weighs the experts per observation and per denoising
+    # step; the ensemble, given the same weights, stays uniform whatever they are
+    trained = perturb_(ready(cfg), std=0.3, seed=1)
+    w = trained.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(0)).router_weights
+    assert torch.allclose(w.sum(-1), torch.ones(6, cfg.scheduler.num_inference_steps), atol=1e-6) and bool((w >= 0).all())
+    assert (w[0] - w[1]).abs().max() > 1e-3 and (w[:, 0] - w[:, -1]).abs().max() > 1e-3
     ens = ready(with_variant(cfg, "mof_ensemble"))
-    assert ens.predict_action(obs_of(batch)).mode == "uniform"
+    ens.load_state_dict(trained.state_dict(), strict=False)
+    ens_out = ens.predict_action(obs_of(batch))
+    assert ens_out.mode == "uniform" and torch.equal(ens_out.router_weights, torch.full_like(ens_out.router_weights, 0.25))
     # the same seed gives the same chunk; the chunk is finite and the grippers stay readable
     again = policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(0))
     assert torch.equal(out.actions, again.actions) and bool(torch.isfinite(out.actions).all())
+
+
+@pytest.mark.parametrize("variant", [None, "ortho_proj", "canonical_left"])
+def test_experts_that_predict_the_noise_in_their_frame_have_zero_loss(variant: str | None, monkeypatch) -> None:
+    """Oracle experts: each predicts the training noise ε expressed in its own frame. Taken back to
+    the canonical frame and fused with any weights on the simplex, that is ε again, so L_mix = 0
+    and L_aux = 0. Wrong frame maps (𝐓 instead of 𝐓⁻¹ on the way back), weights off the simplex or
+    a fusion over the wrong axis leave L_mix > 0; the untouched experts' loss shows the bar is real."""
+    import mof_core.policy.mof as mof_module
+
+    cfg = preset("tiny", variant)
+    policy = perturb_(ready(cfg), std=0.3, seed=3)  # a router far from uniform
+    batch = make_batch(cfg, 4, seed=2)
+    seen: dict[str, object] = {}
+    sample_noise = mof_module.sample_training_noise
+
+    def capture_noise(*args, **kwargs):  # type: ignore[no-untyped-def]
+        seen["noise"] = sample_noise(*args, **kwargs)
+        return seen["noise"]
+
+    expert_inputs = policy._expert_inputs
+
+    def capture_plan(x_k, plan):  # type: ignore[no-untyped-def]
+        seen["plan"] = plan
+        return expert_inputs(x_k, plan)
+
+    def oracle(inputs, k, cond, execution):  # type: ignore[no-untyped-def]
+        return seen["plan"].noises_to_experts(seen["noise"][1])  # type: ignore[attr-defined,index]
+
+    monkeypatch.setattr(mof_module, "sample_training_noise", capture_noise)
+    monkeypatch.setattr(policy, "_expert_inputs", capture_plan)
+    with torch.no_grad():
+        real = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+        monkeypatch.setattr(policy, "expert_predictions", oracle)
+        perfect = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    assert float(real["loss_mix"]) > 0.05
+    assert float(perfect["loss_mix"]) < 1e-9 and float(perfect["loss_aux"]) < 1e-9
 
 
 def test_no_aux_and_float64_observations() -> None:
@@ -98,16 +147,22 @@ def test_ee_attached_experts_are_equivariant_to_moving_the_whole_scene() -> None
     # With experts whose frames ride on the end-effectors (left, right, rel_traj with left-frame
     # proprioception) and a left canonical frame, everything an expert sees is invariant when the
     # whole scene moves by a rigid G in the base frame; the chunk in the base frame must then move
-    # by exactly G: a(G·obs) = 𝒯_G(a(obs)) for the same noise.
-    cfg = preset("tiny").replace(experts=("left", "right", "rel_traj"), canonical="left",
+    # by exactly G: a(G·obs) = 𝒯_G(a(obs)) for the same noise. The base moves between the
+    # observation steps (random odometry), so G, a motion in the newest base frame, acts on the
+    # poses of step s (in that step's base frame) as A_s⁻¹ G A_s with A_s = (ᵒT_b,N)⁻¹ ᵒT_b,s.
+    # The object poses move with the scene, so the objects are part of what must be invariant.
+    cfg = preset("tiny").replace(experts=("left", "right", "rel_traj"), canonical="left", objects=("tray", "cup"),
                                  lowdim_keys=("ee_left", "ee_right", "gripper"), proprio_frame_override={"rel_traj": "left"})
     policy = perturb_(ready(cfg))
     batch = make_batch(cfg, 2, seed=7)
     obs = obs_of(batch)
     G = _rigid(11)
+    A = torch.linalg.inv(obs["base_pose"][:, -1:]) @ obs["base_pose"]
+    G_s = torch.linalg.inv(A) @ G @ A
+    assert (G_s[:, 0] - G).abs().max() > 0.05  # the base did move: the per-step G differs
     moved = dict(obs)
-    moved["ee_left"] = G @ obs["ee_left"]
-    moved["ee_right"] = G @ obs["ee_right"]
+    for key in ("ee_left", "ee_right", "objects/tray", "objects/cup"):
+        moved[key] = G_s @ obs[key]
     a = policy.predict_action(obs, generator=torch.Generator().manual_seed(5)).actions
     b = policy.predict_action(moved, generator=torch.Generator().manual_seed(5)).actions
     expected = transform_state(a, G.expand(2, 2, 4, 4), policy.layout)
@@ -292,3 +347,64 @@ def test_camera_without_crop_is_resized_and_cameras_do_not_share_encoders() -> N
     assert vis is not None and vis.shape == (1, cfg.n_obs_steps, 16)
     with pytest.raises(ValueError, match="images/head"):
         policy.predict_action({**obs_of(batch), "images/head": batch["images/head"][..., :2]})
+
+
+def test_every_expert_sees_the_objects_in_its_own_frame_normalized_like_its_actions() -> None:
+    # Independent computation with scipy: the object pose in the frame of each arm slot of the
+    # expert (left: left EE frame, base_rel: base rotation re-centred at each hand, rel_traj: each
+    # hand's own frame), [p, c¹, c²], p normalized by the normalizer's offset of that arm in that
+    # frame and its scale; only the newest observation step counts.
+    from scipy.spatial.transform import Rotation
+
+    cfg = preset("tiny").replace(objects=("tray", "cup"))
+    policy = ready(cfg)
+    enc, norm = policy.obs_encoder, policy.normalizer
+    obs = obs_of(make_batch(cfg, 3, seed=4, dtype=torch.float64))
+    assert enc.cond_dim == cfg.n_obs_steps * enc.step_dim + 2 * 2 * 9
+    ee = {a: obs[f"ee_{a}"][:, -1].numpy() for a in ("left", "right")}
+    for expert in cfg.experts:
+        got = enc.object_features(obs, expert).numpy().reshape(3, 2, 2, 9)  # (B, arm slot, object, 9)
+        s, offset = norm.position_scale[expert], norm.position_offset[expert]
+        for b in range(3):
+            for a, arm in enumerate(("left", "right")):
+                R_e = Rotation.from_matrix(ee[arm][b, :3, :3])
+                p_e = ee[arm][b, :3, 3]
+                for k, name in enumerate(cfg.objects):
+                    P = obs[f"objects/{name}"][b, -1].numpy()
+                    R_o, p_o = Rotation.from_matrix(P[:3, :3]), P[:3, 3]
+                    if expert == "base_rel":
+                        R, p = R_o, p_o - p_e
+                    elif expert == "rel_traj":
+                        R, p = R_e.inv() * R_o, R_e.inv().apply(p_o - p_e)
+                    else:  # left / right: both slots in that hand's frame
+                        hand = ee[expert][b]
+                        R_h = Rotation.from_matrix(hand[:3, :3])
+                        R, p = R_h.inv() * R_o, R_h.inv().apply(p_o - hand[:3, 3])
+                    m = R.as_matrix()
+                    expected = np.concatenate([(p - offset[a]) / s, m[:, 0], m[:, 1]])
+                    np.testing.assert_allclose(got[b, a, k], expected, atol=1e-5)
+    # the older observation step of an object does not enter; the newest does
+    older = {**obs, "objects/tray": obs["objects/tray"].clone()}
+    older["objects/tray"][:, 0] = obs["objects/cup"][:, 0]
+    cond = policy.conditioning(obs)[0]
+    assert torch.equal(policy.conditioning(older)[0], cond)
+    newer = {**obs, "objects/tray": obs["objects/tray"].clone()}
+    newer["objects/tray"][:, -1] = obs["objects/cup"][:, -1]
+    assert (policy.conditioning(newer)[0] - cond).abs().max() > 1e-2
+    assert policy.predict_action(obs).actions.shape == (3, cfg.horizon, 20)
+
+
+def test_a_policy_with_objects_refuses_an_observation_without_them() -> None:
+    cfg = preset("tiny").replace(objects=("tray",))
+    assert "objects/tray" in cfg.obs_keys
+    assert PolicyConfig.from_json(cfg.to_json()).objects == ("tray",)  # saved with the checkpoint config
+    policy = ready(cfg)
+    obs = obs_of(make_batch(cfg, 2))
+    with pytest.raises(ValueError, match="missing 'objects/tray'"):
+        policy.predict_action({k: v for k, v in obs.items() if k != "objects/tray"})
+    with pytest.raises(ValueError, match="'objects/tray' must have shape"):
+        policy.predict_action({**obs, "objects/tray": obs["objects/tray"][..., :3, :]})
+    with pytest.raises(ValueError, match="objects must be distinct"):
+        cfg.replace(objects=("tray", "tray"))
+    assert "base_pose" in preset("real").obs_keys  # odometry aligns a two-step history
+    assert "base_pose" not in preset("real", n_obs_steps=1).obs_keys

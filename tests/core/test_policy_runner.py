@@ -113,6 +113,33 @@ def test_a_chunk_planned_before_a_reset_is_dropped(policy, proprio) -> None:  # 
         runner.plan(S)
 
 
+def test_a_chunk_planned_on_the_clock_before_a_rewind_is_dropped(policy, proprio) -> None:  # type: ignore[no-untyped-def]
+    """The sim rewinds its clock at a reset before anyone calls `reset`: a chunk whose inference
+    straddles the rewind (planned at t=10 s from the old episode) must not be published at t=0.5 s."""
+    runner = PolicyRunner(policy, RunnerConfig(replan_period=0.8), proprio)
+    _feed(runner, 9.0, 10.0)
+    assert runner.due(10 * S)
+    straddling = runner.plan(10 * S)  # inference starts on the old clock ...
+    assert straddling.stamp_ns == 10 * S
+    _feed(runner, 0.0, 0.5, base_x=5.0)  # ... the sim resets meanwhile; no /mof/reset yet
+    assert not runner.accept(straddling, now_ns=round(0.5 * S))
+    # the next chunk comes from the new episode at once, and is accepted on the new clock
+    assert runner.due(round(0.5 * S))
+    fresh = runner.plan(round(0.5 * S))
+    assert fresh.stamp_ns == round(0.5 * S)
+    assert runner.accept(fresh, now_ns=round(0.55 * S))
+    assert not runner.due(round(0.6 * S))  # and replanning is paced from it
+    # a chunk stamped ahead of the clock is dropped even when no earlier reading showed the
+    # rewind (a runner that never looked at the old clock), and kept within the tolerance
+    other = PolicyRunner(policy, RunnerConfig(future_tolerance=0.25), proprio)
+    _feed(other, 9.0, 10.0)
+    chunk = other.plan(10 * S)
+    assert not other.accept(chunk, now_ns=round(0.5 * S))
+    assert other.accept(chunk, now_ns=round(9.8 * S))
+    # without a clock reading the old behaviour stays: only a reset drops a chunk
+    assert other.accept(other.plan(10 * S))
+
+
 def test_missing_and_stale_observations_give_no_chunk(policy, proprio) -> None:  # type: ignore[no-untyped-def]
     runner = PolicyRunner(policy, RunnerConfig(max_obs_age=0.5), proprio)
     for t in np.arange(0.0, 1.0, 0.01):
@@ -166,3 +193,111 @@ def test_point_clouds_are_resampled_and_must_be_in_the_base_frame(proprio) -> No
     assert all(any(np.allclose(p, c) for c in cloud) for p in points.reshape(-1, 3))
     chunk = runner.plan(S)
     assert np.all(np.isfinite(chunk.actions))
+
+
+def _tray_pose(t: float) -> np.ndarray:
+    pose = np.eye(4)
+    c, s = np.cos(0.3 * t), np.sin(0.3 * t)
+    pose[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    pose[:3, 3] = [0.6 + 0.05 * t, -0.1, 0.8]
+    return pose
+
+
+def test_object_poses_are_one_more_aligned_stream(proprio) -> None:  # type: ignore[no-untyped-def]
+    policy = _policy(objects=("tray",))
+    runner = PolicyRunner(policy, RunnerConfig(max_obs_age=0.5), proprio)
+    assert runner.objects == ("tray",) and "objects" in runner.history.stream_names
+    _feed(runner, 0.0, 1.0)
+    assert not runner.due(S)  # no object poses yet
+    with pytest.raises(ObservationError, match="'objects'"):
+        runner.plan(S)
+    cup = np.eye(4)
+    for t in np.arange(0.0, 1.0 + 1e-9, 0.01):  # at the odometry rate, with an object the policy ignores
+        runner.add_objects(round(t * S), ["cup", "tray"], np.stack([cup, _tray_pose(t)]))
+    window, _ = runner.window(S)
+    obs = runner.observation(window)
+    assert obs["objects/tray"].shape == (1, 2, 4, 4) and obs["objects/tray"].dtype == np.float32
+    for k, stamp in enumerate(window.sample_stamps_ns["objects"]):
+        np.testing.assert_allclose(obs["objects/tray"][0, k], _tray_pose(stamp / S), atol=1e-6)
+    assert runner.plan(S).actions.shape == (policy.config.horizon, 20)
+    # the same staleness rule as every stream: objects that stopped 0.6 s ago refuse the window
+    _feed(runner, 1.0, 1.6)
+    with pytest.raises(ObservationError, match=r"'objects' is 0\.600 s old"):
+        runner.plan(round(1.6 * S))
+    with pytest.raises(ObservationError, match=r"lack \['tray'\]"):
+        runner.add_objects(S, ["cup"], cup[None])
+    with pytest.raises(ObservationError, match="frame 'odom'"):
+        runner.add_objects(S, ["tray"], cup[None], frame_id="odom")
+    sheared = cup.copy()
+    sheared[0, 1] = 0.3
+    with pytest.raises(ObservationError, match="not finite rigid"):
+        runner.add_objects(S, ["tray"], sheared[None])
+    blind = PolicyRunner(_policy(), RunnerConfig(), proprio)
+    blind.add_objects(S, ["tray"], cup[None])  # a policy without objects ignores them
+    assert "objects" not in blind.history.stream_names
+
+
+def test_the_scripted_demonstrator_runs_through_the_runner_on_the_live_state(proprio) -> None:  # type: ignore[no-untyped-def]
+    # Real simulator, real forward kinematics: the runner's observation (FK of the joint states,
+    # odometry, object poses) gives the scripted policy the same plan as the simulator's own
+    # observation does, and the chunk is marked "scripted" with no router weights.
+    from mof_core.planner_policy import PlannerPolicy
+    from mof_core.policy_runner import SCRIPTED_MODE
+    from sim_bridge.model import SimModelConfig
+    from sim_bridge.scripted_policy import ScriptedPolicy
+    from sim_bridge.sim_env import SimEnv
+
+    env = SimEnv("lift_tray", SimModelConfig(cameras=()))
+    env.reset(seed=3)
+    scripted = ScriptedPolicy("lift_tray")
+    planner = PlannerPolicy(scripted, scripted.layout, scripted.horizon, scripted.action_dt, env.task.objects)
+    runner = PolicyRunner(planner, RunnerConfig(replan_period=1.6), proprio)
+    assert runner.n_obs_steps == 1 and runner.objects == env.task.objects
+    for _ in range(30):
+        env.step(duration=0.01)
+        stamp = round(env.time * S)
+        names, q, _ = env.joint_state()
+        runner.add_joint_state(stamp, names, q)
+        runner.add_base_pose(stamp, env.base_pose())
+        objects = env.object_poses_base()
+        runner.add_objects(stamp, list(objects), np.stack(list(objects.values())))
+    now = round(env.time * S)
+    assert runner.due(now)
+    chunk = runner.plan(now)
+    assert chunk.mode == SCRIPTED_MODE and chunk.router_per_step.size == 0 and chunk.expert_names == ()
+    assert chunk.actions.shape == (16, 20) and chunk.stamp_ns == now
+    reference = ScriptedPolicy("lift_tray")
+    obs = env.observation(images=False)
+    np.testing.assert_allclose(chunk.actions, reference.plan(obs), atol=1e-4)
+    # a reset restarts the script: the next chunk starts again from where the hands are now
+    runner.reset()
+    assert scripted._t0 is None
+
+
+def test_planner_policy_restarts_the_script_when_the_clock_goes_back() -> None:
+    # ScriptedPolicy refuses a time before its episode's first plan; the planner adapter must see
+    # a rewound clock (a sim reset) as a new episode and restart the script instead.
+    from mof_core.planner_policy import PlannerPolicy
+    from sim_bridge.model import SimModelConfig
+    from sim_bridge.scripted_policy import ScriptedPolicy
+    from sim_bridge.sim_env import SimEnv
+
+    env = SimEnv("lift_tray", SimModelConfig(cameras=()))
+    obs = env.reset(seed=2)
+    scripted = ScriptedPolicy("lift_tray")
+    planner = PlannerPolicy(scripted, scripted.layout, scripted.horizon, scripted.action_dt, env.task.objects)
+
+    def batched(o: dict, time: float) -> dict:
+        keys = planner.config.obs_keys
+        return {k: np.asarray(time if k == "time" else o[k])[None, None] for k in keys}
+
+    late = planner.predict_action(batched(obs, 5.0)).actions
+    with pytest.raises(ValueError, match="before the episode's first plan"):
+        scripted.plan({**obs, "time": np.array(1.0)})  # what would happen without the restart
+    early = planner.predict_action(batched(obs, 1.0)).actions
+    np.testing.assert_allclose(early, late, atol=1e-12)  # the same state: the same first chunk
+    with pytest.raises(ValueError, match="missing 'objects/tray'"):
+        planner.predict_action({k: v for k, v in batched(obs, 1.2).items() if k != "objects/tray"})
+    short = PlannerPolicy(scripted, scripted.layout, 8, scripted.action_dt, env.task.objects)
+    with pytest.raises(ValueError, match=r"shape \(16, 20\), expected \(8, 20\)"):
+        short.predict_action(batched(obs, 1.4))

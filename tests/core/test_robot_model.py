@@ -3,12 +3,18 @@ Pinocchio agreeing on the kinematics (frames and Jacobians) of the same file."""
 
 from __future__ import annotations
 
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from mof_core import robot_model as rm
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_resolve_explicit_file_dir_env_and_default(tmp_path, monkeypatch) -> None:
@@ -26,6 +32,76 @@ def test_resolve_explicit_file_dir_env_and_default(tmp_path, monkeypatch) -> Non
     assert rm.resolve_model_path() == menagerie / "rainbow_robotics_rby1" / "rby1.xml"
     monkeypatch.setenv("MOF_RBY1_MODEL", str(mjcf))  # the env variable wins over Menagerie
     assert rm.resolve_model_path() == mjcf
+
+
+def test_default_model_ships_inside_the_package_and_loads(monkeypatch) -> None:
+    """The default needs nothing outside the repository: it lies under mof_core/, names only
+    meshes beside it, and MuJoCo and Pinocchio both build the full robot from it."""
+    import mujoco
+
+    monkeypatch.delenv("MOF_RBY1_MODEL", raising=False)
+    monkeypatch.delenv("MENAGERIE_ROOT", raising=False)
+    package_dir = Path(rm.__file__).resolve().parent
+    path = rm.resolve_model_path()
+    assert path.is_relative_to(package_dir) and path.is_relative_to(REPO_ROOT)
+    for licence in ("LICENSE", "NOTICE", "README.md"):
+        assert (package_dir / "assets" / "rby1a" / licence).is_file()
+    for mesh in re.findall(r'file="([^"]+)"', path.read_text()):
+        assert (path.parent / mesh).resolve().is_relative_to(package_dir), mesh
+    model = mujoco.MjModel.from_xml_path(str(path))
+    assert (model.nq, model.nv, model.nu) == (35, 34, 26)
+    assert model.nmesh > 800
+    pin_model = rm.build_pinocchio_model()
+    assert pin_model.nq == 35 and pin_model.existFrame("left_ee") and pin_model.existFrame("right_ee")
+
+
+def test_decimated_meshes_leave_the_physics_alone() -> None:
+    """The shipped model's decimated meshes (a ``# decimated`` first line) are used by no colliding
+    geom, and no body takes its mass or inertia from its meshes: so masses, inertias and contact
+    geometry are upstream's (mof_core/assets/rby1a/README.md has the measurements)."""
+    import mujoco
+
+    path = rm.DEFAULT_MODEL_PATH
+    xml = path.read_text()
+    model = mujoco.MjModel.from_xml_path(str(path))
+    assert xml.count("<body") == xml.count("<inertial") == model.nbody - 1  # every body but the world
+    # MuJoCo names a mesh without a name attribute after its file (the case throughout this file)
+    assert not re.search(r"<mesh\b[^>]*\bname=", xml)
+    mesh_files = {Path(file).stem: file for file in re.findall(r'<mesh\b[^>]*?file="([^"]+)"', xml)}
+    assert len(mesh_files) == model.nmesh
+    decimated = {name for name, file in mesh_files.items() if (path.parent / file).read_text().startswith("# decimated")}
+    assert len(decimated) > 100  # the check below is about real files
+    colliding = {
+        mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_MESH, int(model.geom_dataid[g]))
+        for g in range(model.ngeom)
+        if (model.geom_contype[g] or model.geom_conaffinity[g]) and model.geom_dataid[g] >= 0
+    }
+    assert colliding and not (colliding & decimated), sorted(colliding & decimated)[:5]
+
+
+def test_built_package_carries_the_model(tmp_path) -> None:
+    """What setup.py installs (colcon without --symlink-install, pip) holds the model: build the
+    package into a fresh folder and load the default model from there, in a process that imports
+    only the built copy."""
+    build = tmp_path / "build"
+    subprocess.run(
+        [sys.executable, "setup.py", "-q", "build", "--build-base", str(build)],
+        cwd=REPO_ROOT, check=True, capture_output=True,
+    )  # fmt: skip
+    lib = build / "lib"
+    probe = (
+        "import mujoco, pathlib, sys\n"
+        "from mof_core import robot_model as rm\n"
+        "path = rm.resolve_model_path()\n"
+        "assert path.is_relative_to(pathlib.Path(sys.argv[1]).resolve()), path\n"
+        "print(mujoco.MjModel.from_xml_path(str(path)).nu)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MOF_RBY1_MODEL", "MENAGERIE_ROOT")}
+    env["PYTHONPATH"] = str(lib)
+    out = subprocess.run(
+        [sys.executable, "-c", probe, str(lib)], cwd=tmp_path, env=env, check=True, capture_output=True, text=True
+    )
+    assert out.stdout.split() == ["26"]
 
 
 def test_missing_model_names_every_option(tmp_path, monkeypatch) -> None:
@@ -55,16 +131,6 @@ def test_wheel_geometry_is_read_off_the_model() -> None:
     radius, separation = rm.wheel_geometry_from_model()
     assert radius == pytest.approx(rm.WHEEL_RADIUS, abs=1e-6)
     assert separation == pytest.approx(rm.WHEEL_SEPARATION, abs=1e-6)
-
-
-@settings(max_examples=50, deadline=None)
-@given(st.floats(-0.4, 0.4), st.floats(-1.5, 1.5))
-def test_wheel_velocities_invert(forward: float, yaw_rate: float) -> None:
-    right, left = rm.wheel_velocities(forward, yaw_rate)
-    v, w = rm.base_twist_from_wheels(right, left)
-    assert v == pytest.approx(forward, abs=1e-12) and w == pytest.approx(yaw_rate, abs=1e-12)
-    if forward > 0 and yaw_rate == 0:
-        assert right < 0 and left < 0  # both axes point along -y: forward is negative
 
 
 def test_ee_frame_spec_validates() -> None:

@@ -137,3 +137,25 @@ def test_bad_arguments_are_refused(tmp_path: Path) -> None:
         SequenceSampler(store, horizon=4).batch([100])
     with pytest.raises(ValueError, match="channels"):
         express_in_frame(np.zeros((2, 19)), np.eye(4), store.layout)
+
+
+def test_object_poses_come_with_the_observation_window(tmp_path: Path) -> None:
+    rng = np.random.default_rng(11)
+    layout = ActionLayout.bimanual()
+    store = EpisodeStore.create(tmp_path / "s.zarr", layout, cameras=(), objects=("tray",))
+    length = 6
+    tray = np.stack([_pose(rng) for _ in range(length)])
+    step = np.arange(length, dtype=np.float64)
+    store.add_episode({
+        "action": poses_to_action(layout, [tray, tray], np.stack([step, step], -1)),
+        "ee_left": tray, "ee_right": tray, "gripper": np.stack([step, step], -1),
+        "base_pose": tray, "joint_pos": step[:, None], "objects/tray": tray,
+    })
+    sampler = SequenceSampler(store, n_obs_steps=2, horizon=4, pad_after=1)
+    assert "objects/tray" in sampler.keys
+    batch = sampler.batch(np.arange(len(sampler)))
+    rows = batch["joint_pos"][..., 0].astype(int)  # (N, T_obs) time index of every window step
+    assert batch["objects/tray"].shape == (len(sampler), 2, 4, 4)
+    np.testing.assert_array_equal(batch["objects/tray"], tray.astype(np.float32)[rows])
+    with pytest.raises(ValueError, match="objects/cup"):
+        SequenceSampler(store, keys=("ee_left", "objects/cup"))

@@ -135,3 +135,37 @@ def test_create_refuses_existing_path_and_read_only_writes(tmp_path: Path) -> No
     with pytest.raises(FileNotFoundError):
         EpisodeStore.open(tmp_path / "missing.zarr")
     assert json.loads(json.dumps(EpisodeStore.open(path).attrs))["cameras"] == []
+
+
+def test_object_poses_round_trip_in_their_own_keys(tmp_path: Path) -> None:
+    rng = np.random.default_rng(6)
+    store = EpisodeStore.create(tmp_path / "s.zarr", ActionLayout.bimanual(), cameras=(), objects=("cup", "plate"))
+    assert store.keys[-2:] == ("objects/cup", "objects/plate") and store.objects == ("cup", "plate")
+    ep = _episode(rng, 4, cameras=())
+    ep["objects/cup"], ep["objects/plate"] = _random_poses(rng, 4), _random_poses(rng, 4)
+    store.add_episode(ep)
+    got = EpisodeStore.open(tmp_path / "s.zarr").episode(0)
+    np.testing.assert_array_equal(got["objects/plate"], ep["objects/plate"].astype(np.float32))
+    assert got["objects/cup"].dtype == np.float32 and got["objects/cup"].shape == (4, 4, 4)
+    missing = dict(ep)
+    missing.pop("objects/plate")
+    with pytest.raises(ValueError, match=r"missing keys \['objects/plate'\]"):
+        store.add_episode(missing)
+    sheared = dict(ep)
+    sheared["objects/cup"] = ep["objects/cup"].copy()
+    sheared["objects/cup"][0, 0, 0] *= 1.5
+    with pytest.raises(ValueError, match="'objects/cup'"):
+        store.add_episode(sheared)
+    assert store.n_episodes == 1
+    with pytest.raises(ValueError, match="distinct"):
+        EpisodeStore.create(tmp_path / "t.zarr", ActionLayout.bimanual(), cameras=(), objects=("cup", "cup"))
+
+
+def test_store_of_schema_version_1_is_refused_with_what_to_do(tmp_path: Path) -> None:
+    path = tmp_path / "old.zarr"
+    EpisodeStore.create(path, ActionLayout.bimanual(), cameras=())
+    group = zarr.open_group(str(path), mode="r+")
+    group.attrs["schema_version"] = 1  # what a store written before object poses looks like
+    del group.attrs["objects"]
+    with pytest.raises(ValueError, match=r"schema version 1, this code reads version 2 .*objects.*mof demos"):
+        EpisodeStore.open(path)

@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 import torch
 
+from mof_core.data.sampler import SequenceSampler
 from mof_core.data.store import EpisodeStore
 from mof_core.data.synthetic import Fig1DatasetConfig, make_fig1_store
-from mof_core.train.action_error import chunk_errors
+from mof_core.train.action_error import chunk_errors, evaluate_action_error, window_indices
+from mof_core.train.checkpoint import load_policy
 from mof_core.train.config import TrainConfig, apply_overrides, load_run_config
-from mof_core.train.loop import BatchStream, epoch_permutation, to_torch_batch, train
+from mof_core.train.loop import BatchStream, _val_loss, epoch_permutation, to_torch_batch, train
 from mof_core.train.setup import check_store_fits, prepare_training
 
 REPO = Path(__file__).resolve().parents[2]
@@ -34,14 +36,27 @@ def _setup(store: EpisodeStore, config: str, overrides: list[str]):
     return run, prepare_training(run, store, progress=False)
 
 
+#: A denoiser that learns this problem in a few seconds: the tiny U-Net (GroupNorm over 2
+#: channels × 2 positions at its bottom) needs thousands of steps to use its input, and in 120 only
+#: goes from 1.15 to ~1.0, the loss of predicting ε̂ = 0 — a drop that a loop learning nothing
+#: but the output's mean also shows. A small DiT keeps its input on the residual path.
+SMALL_DIT = ["policy.denoiser=dit", "policy.dit.d_model=32", "policy.dit.n_layers=2", "policy.dit.n_heads=2",
+             "policy.dit.step_embed_dim=16"]
+
+
 def test_loss_goes_down(store: EpisodeStore) -> None:
     run, s = _setup(store, "tiny:dp_left", ["train.steps=120", "train.batch_size=32", "train.warmup_steps=10",
-                                            "train.lr=2e-3"])
+                                            "train.lr=1e-3", *SMALL_DIT])
+    # the objective with the noise held fixed (same seed before and after), on every window
+    before = _val_loss(s.policy, s.sampler, 32, "cpu", seed=5)
     result = train(s.policy, s.sampler, s.normalizer, run, None, progress=False)
+    after = _val_loss(s.policy, s.sampler, 32, "cpu", seed=5)
     losses = [h["loss"] for h in result.history]
     assert len(losses) == 120
-    # the DP U-Net learns slowly at this size; a fixed seed makes the drop reproducible (~0.86x)
-    assert np.mean(losses[-20:]) < 0.93 * np.mean(losses[:5])
+    # ε-prediction: E‖ε‖² = 1 is what a denoiser that ignores its input gets. Learning means
+    # well below it (measured: 0.99 → 0.15 fixed-noise, 1.00 → 0.15 on the training curve).
+    assert before > 0.8 and after < 0.35 and after < 0.35 * before
+    assert np.mean(losses[-20:]) < 0.4 * np.mean(losses[:5])
 
 
 def test_gradient_accumulation_averages_micro_batches(store: EpisodeStore) -> None:
@@ -168,7 +183,19 @@ def test_mof_train_and_mof_eval_command_lines(store: EpisodeStore, tmp_path: Pat
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["step"] == 5 and result["n_windows"] == 8 and result["episodes"] == [4, 6]
-    assert 0 < result["position_error_m"] < 10 and 0 <= result["rotation_error_rad"] <= np.pi
+    # the numbers are those of the saved weights on the chosen windows: the same evaluation in this
+    # process, from the checkpoint, agrees (a CLI that evaluated other episodes or windows, the
+    # raw instead of the EMA weights, or another checkpoint would not)
+    policy = load_policy(out)
+    cfg = policy.config
+    sampler = SequenceSampler(store, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon, keys=cfg.obs_keys, episodes=[4, 5])
+    expected = evaluate_action_error(policy, sampler, window_indices(len(sampler), 8), seed=0)
+    assert result["position_error_m"] == pytest.approx(expected.position_error_m, rel=1e-4)
+    assert result["rotation_error_rad"] == pytest.approx(expected.rotation_error_rad, rel=1e-4)
+    assert result["per_arm_position_error_m"] == pytest.approx(expected.per_arm_position_error_m, rel=1e-4)
+    other = SequenceSampler(store, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon, keys=cfg.obs_keys, episodes=[0, 1])
+    elsewhere = evaluate_action_error(policy, other, window_indices(len(other), 8), seed=0)
+    assert abs(elsewhere.position_error_m - expected.position_error_m) > 1e-4  # the comparison can tell
     bad = subprocess.run([sys.executable, "-m", "mof_core.cli", "train", "tiny", "--data", str(tmp_path / "none.zarr"),
                           "--out", str(tmp_path / "x"), "--no-progress"], env=env, cwd=REPO, capture_output=True,
                          text=True, timeout=120)

@@ -2,7 +2,7 @@
 
 `loop_checkpoint(base)` returns, in order of preference:
 1. ``$MOF_TEST_CHECKPOINT`` when set (a checkpoint directory),
-2. the checkpoint shipped with the repository for lift_tray (`mof_ros.sim_cli.SHIPPED_DIR`),
+2. the checkpoint shipped with the repository for lift_tray (`mof_ros.sim_config.SHIPPED_DIR`),
    made by ``scripts/main-job --ship``, when it still loads (a warning says why when not),
 3. one trained here: ``mof demos --task lift_tray --episodes 2 --low-dim`` then ``mof train tiny``
    with the loop's horizon (16) for a few steps, under ``base`` (pytest's session temp dir),
@@ -18,7 +18,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from mof_ros.sim_cli import SHIPPED_DIR
+from mof_ros.sim_config import SHIPPED_DIR
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 TASK = "lift_tray"

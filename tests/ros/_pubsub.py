@@ -16,7 +16,7 @@ QOS = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE, durability
 def chunk_message(spec: dict) -> ActionChunk:
     msg = ActionChunk()
     msg.header.stamp.sec, msg.header.stamp.nanosec = spec["stamp"]
-    msg.header.frame_id = msg.frame_id = "base"
+    msg.header.frame_id = "base"
     msg.dt = spec["dt"]
     msg.horizon, msg.action_dim = spec["horizon"], spec["action_dim"]
     msg.channel_names = spec["channel_names"]
@@ -55,7 +55,7 @@ def main() -> int:
                 got["chunk"] = {"stamp": [m.header.stamp.sec, m.header.stamp.nanosec], "dt": m.dt,
                                 "horizon": m.horizon, "action_dim": m.action_dim,
                                 "channel_names": list(m.channel_names), "actions": [float(a) for a in m.actions],
-                                "frame_id": m.frame_id}
+                                "frame_id": m.header.frame_id}
 
             def on_weights(m: RouterWeights) -> None:
                 got["weights"] = {"stamp": [m.header.stamp.sec, m.header.stamp.nanosec],

@@ -147,7 +147,7 @@ def test_controller_node_modes_guard_and_sim_time(ros_env, ros_domain_id, tmp_pa
 
             bad = ActionChunk()
             bad.header.stamp = messages.ns_to_stamp(round(state["t"] * 1e9))
-            bad.header.frame_id = bad.frame_id = "base"
+            bad.header.frame_id = "base"
             bad.dt, bad.horizon, bad.action_dim = 0.2, 16, layout.dim
             bad.channel_names = list(layout.channel_names)
             bad.actions = [float("nan")] * (16 * layout.dim)
@@ -189,3 +189,126 @@ def test_controller_node_refuses_a_bad_parameter(ros_env) -> None:  # type: igno
     )  # fmt: skip
     assert proc.returncode == 1
     assert "guard.force_limit_n" in proc.stdout + proc.stderr
+
+
+def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A 40 MB ActionChunk (10 M float32 actions) arrives while the node tracks: it is refused by
+    its size before any conversion, and the 100 Hz timer keeps publishing, counted in the sim time
+    of the commands' stamps, against a 1 s window just before it in the same run (on a loaded
+    machine the node misses cycles anyway): over the 1 s of /clock after the chunk, the largest gap
+    between commands exceeds the baseline's by at most 0.5 s and at least half as many commands
+    go out. What remains is the transport: receiving 48 MB over loopback DDS on two loaded cores
+    takes a few hundred ms of the machine before any callback runs."""
+    import array
+
+    import rclpy
+    from geometry_msgs.msg import WrenchStamped
+    from mof_msgs.msg import ActionChunk, ControllerStatus
+    from nav_msgs.msg import Odometry
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+
+    from mof_core.action_space import ActionLayout
+    from mof_ros import messages
+    from tests.control.helpers import STATE_JOINTS, ee_poses, home_positions, pinocchio_model
+
+    cmd = [executable("controller_node"), "--ros-args", "--params-file", "config/controller.yaml", "-p", "use_sim_time:=true"]
+    logs = tmp_path / "logs"
+    with processes(cmd, env=ros_env, log_dir=logs):
+        wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)
+        context = Context()
+        rclpy.init(context=context, domain_id=ros_domain_id)
+        try:
+            node = rclpy.create_node("controller_probe", context=context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            qos = QoSProfile(depth=10)
+            pub = {
+                "clock": node.create_publisher(Clock, "/clock", qos),
+                "joints": node.create_publisher(JointState, "/joint_states", qos),
+                "odom": node.create_publisher(Odometry, "/odom", qos),
+                "left": node.create_publisher(WrenchStamped, "/left_ee/wrench", qos),
+                "right": node.create_publisher(WrenchStamped, "/right_ee/wrench", qos),
+                "chunk": node.create_publisher(ActionChunk, "/mof/action_chunk", qos),
+            }
+            status: list[ControllerStatus] = []
+            stamps: list[float] = []
+            node.create_subscription(ControllerStatus, "/wbc/status", status.append, qos)
+            node.create_subscription(
+                JointState, "/wbc/joint_command",
+                lambda m: stamps.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9), qos,
+            )  # fmt: skip
+            joints = home_positions()
+            t = [200.0]
+
+            def tick() -> None:
+                t[0] += 0.01
+                ns = round(t[0] * 1e9)
+                clock = Clock()
+                clock.clock = messages.ns_to_stamp(ns)
+                pub["clock"].publish(clock)
+                pub["joints"].publish(messages.joint_state_to_msg(STATE_JOINTS, joints, None, ns))
+                pub["odom"].publish(messages.odometry_to_msg(np.eye(4), np.zeros(3), np.zeros(3), ns))
+                pub["left"].publish(messages.wrench_to_msg(np.zeros(3), np.zeros(3), ns, "left_ee"))
+                pub["right"].publish(messages.wrench_to_msg(np.zeros(3), np.zeros(3), ns, "right_ee"))
+                end = time.monotonic() + 0.01
+                while time.monotonic() < end:
+                    executor.spin_once(timeout_sec=0.002)
+
+            def wait_for(mode: str, seconds: float = 30.0) -> ControllerStatus:
+                deadline = time.monotonic() + seconds
+                while time.monotonic() < deadline:
+                    tick()
+                    if status and status[-1].mode == mode:
+                        return status[-1]
+                raise AssertionError(f"no {mode!r} status; last: {status[-1] if status else None}\n{read_logs(logs)}")
+
+            wait_for("idle")
+            layout = ActionLayout.bimanual()
+            left, right = ee_poses(pinocchio_model(), joints)
+            actions = np.zeros((16, layout.dim))
+            for side, T in (("left", left), ("right", right)):
+                arm = layout.arm(side)
+                actions[:, arm.position] = T[:3, 3]
+                actions[:, arm.rot_col1], actions[:, arm.rot_col2] = T[:3, 0], T[:3, 1]
+            pub["chunk"].publish(messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, round(t[0] * 1e9)))
+            wait_for("tracking")
+
+            def window_after(start: float) -> tuple[float, int]:
+                """(largest gap, count) of the command stamps in (start, now], the gaps from start
+                and to now included (a node still stalled at the end has a gap there)."""
+                window = [s for s in stamps if start < s <= t[0] + 1e-6]
+                return float(np.diff([start, *window, t[0]]).max()), len(window)
+
+            start = t[0]
+            for _ in range(100):
+                tick()
+            base_gap, base_count = window_after(start)
+
+            huge = ActionChunk()
+            huge.header.stamp = messages.ns_to_stamp(round(t[0] * 1e9))
+            huge.header.frame_id = "base"
+            huge.dt, huge.action_dim = 0.2, layout.dim
+            huge.horizon = 10_000_000 // layout.dim  # consistent sizes, 40 MB of float32
+            # A million channel names on top: 8 MB more to carry, but a million Python strings to
+            # build when the message is deserialized, which the fixed node never does.
+            huge.channel_names = ["x"] * 1_000_000
+            values = array.array("f")
+            values.frombytes(np.zeros(huge.horizon * layout.dim, dtype=np.float32).tobytes())
+            huge.actions = values
+            pub["chunk"].publish(huge)
+            start = t[0]
+            for _ in range(100):
+                tick()
+            gap, count = window_after(start)
+            figures = f"largest command gap {gap:.3f} s ({base_gap:.3f} s before), {count} commands ({base_count} before)"
+            assert gap <= base_gap + 0.5 + 1e-6, figures
+            assert count >= 0.5 * base_count, figures
+            refused = [s for s in status if "chunk refused" in s.reason]
+            assert refused and "too large" in refused[-1].reason, [s.reason for s in status[-3:]]
+        finally:
+            context.try_shutdown()
+    assert "Traceback" not in read_logs(logs)

@@ -1,9 +1,16 @@
-"""The whole loop, three node processes on sim time: sim_bridge_node → policy_node → controller_node.
+"""The whole loop, three node processes on sim time: sim_bridge_node → policy_node → controller_node,
+with the scripted policy (policy_node ``-p policy:=scripted``, the task's demonstrator planning
+from the live state as a learned policy would) and the real guard limits of config/controller.yaml.
 
-Chunks flow (one per replan period of sim time, stamped at the newest observation), the
-controller tracks them, /mof/router_weights carries the expert names with weights summing to 1;
-then the policy node is killed (SIGKILL, as a crash) and the controller, once its newest chunk is
-older than its timeout, holds: zero joint velocities and mode ``holding``.
+1. Chunks flow (one per replan period of sim time, stamped at the newest observation, the router
+   topic silent for a script), the controller tracks them without a guard latch; then the policy
+   node is killed (SIGKILL, as a crash) and the controller goes on with its last chunk until the
+   chunk timeout (sim time), then holds: zero joint velocities and mode ``holding``.
+2. ``mof sim --task lift_tray --policy scripted --episodes 1``: the task succeeds through the
+   three real processes, with no guard latch.
+
+The learned policy's chunks and router weights through a real node: tests/ros/test_policy_node.py.
+Everything is counted in sim time; wall-clock bounds are liveness timeouts only.
 """
 
 from __future__ import annotations
@@ -17,20 +24,14 @@ import numpy as np
 import pytest
 
 from mof_ros import messages as m
-from tests.ros._checkpoint import loop_checkpoint
-from tests.ros.rosutil import REPO_ROOT, executable, processes, read_logs
+from mof_ros import stack
+from tests.ros.rosutil import REPO_ROOT, processes, read_logs
 
 pytestmark = pytest.mark.ros
-CONFIG = REPO_ROOT / "config"
 REPLAN = 1.6
 #: the controller's chunk timeout for this test (s of sim time; config/controller.yaml says 5).
 CHUNK_TIMEOUT = 3.0
 S = 1e9
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:  # type: ignore[no-untyped-def]
-    return loop_checkpoint(tmp_path_factory.getbasetemp())
 
 
 class LoopProbe:
@@ -92,19 +93,16 @@ class LoopProbe:
 
 
 def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_holding(
-    checkpoint: Path, ros_env: dict[str, str], ros_domain_id: int, tmp_path: Path
+    ros_env: dict[str, str], ros_domain_id: int, tmp_path: Path
 ) -> None:
-    sim = [executable("sim_bridge_node"), "--ros-args", "--params-file", str(CONFIG / "sim_bridge.yaml"),
+    # the stack's own command lines (mof_ros.stack: parameter files, sim time); the real guard limits
+    sim = [*stack.node("sim_bridge_node").executable(), *stack.node("sim_bridge_node").ros_args(sim=True),
            "-p", "task:=lift_tray", "-p", "low_dim:=true"]
-    # The test's policy is trained for seconds, so its targets can drive a hand into the table; the
-    # wrench guard (tested on its own in tests/control) would then latch and mask the timeout hold
-    # this test is about, so its limits are lifted here.
-    controller = [executable("controller_node"), "--ros-args", "--params-file", str(CONFIG / "controller.yaml"),
-                  "--params-file", str(CONFIG / "controller_sim.yaml"),
-                  "-p", "use_sim_time:=true", "-p", f"scheduler.chunk_timeout_s:={CHUNK_TIMEOUT}",
-                  "-p", "guard.force_limit_n:=1000000.0", "-p", "guard.torque_limit_nm:=1000000.0"]
-    policy = [executable("policy_node"), "--ros-args", "--params-file", str(CONFIG / "policy.yaml"),
-              "-p", "use_sim_time:=true", "-p", f"checkpoint:={checkpoint}", "-p", f"replan_period:={REPLAN}",
+    controller = [*stack.node("controller_node").executable(), *stack.node("controller_node").ros_args(sim=True),
+                  "-p", f"scheduler.chunk_timeout_s:={CHUNK_TIMEOUT}",
+                  "-p", "ik.base_enabled:=false"]  # lift_tray is fixed-base, as `mof sim` runs it
+    policy = [*stack.node("policy_node").executable(), *stack.node("policy_node").ros_args(sim=True),
+              "-p", "policy:=scripted", "-p", "task:=lift_tray", "-p", f"replan_period:={REPLAN}",
               "-p", "num_threads:=1"]
     probe = LoopProbe(ros_domain_id)
     try:
@@ -139,26 +137,54 @@ def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_
     assert all(c.horizon == 16 and c.action_dim == 20 and c.dt == 0.2 and c.frame_id == "base" for c in chunks)
     gaps = np.diff([c.stamp_ns / S for c in chunks])
     assert np.all(gaps >= REPLAN - 0.05), gaps
-    # router weights: the experts' names, late-phase weights summing to 1, one message per chunk
-    assert len(weights) >= len(chunks) - 1
-    for w in weights:
-        assert w.expert_names == ("base_rel", "left", "right", "rel_traj")
-        assert abs(w.weights.sum() - 1.0) < 1e-5
+    # a script has no router: the router topic stays silent
+    assert weights == []
     # the controller tracks: from its first chunk on it reports `tracking` and moves the joints
     first = next(i for i, s in enumerate(status) if s[1] == "tracking")
     status = status[first:]
-    modes = [s[1] for s in status]
-    assert modes and modes.count("tracking") >= 0.8 * len(modes), (sorted(set(modes)), logs[-4000:])
+    # (counted, not timed: anything but tracking must be a hold on an input that arrived late on
+    # this shared machine — a timeout in sim time — never another fault)
     tracking = [s for s in status if s[1] == "tracking"]
+    other = [s for s in status if s[1] != "tracking"]
+    assert all(s[1] == "holding" and " s old " in s[2] for s in other), (sorted({(s[1], s[2]) for s in other})[:5], logs[-4000:])
+    assert len(tracking) > 50, (len(tracking), len(status))
     errors = np.array([[s[3], s[4]] for s in tracking])
     assert np.all(np.isfinite(errors))
     # the low-passed targets start at the hands: the first tracking cycle is within a few cm (a
-    # bypassed 1 Hz filter would put the error at the full target distance at once). The test's
-    # barely trained policy aims anywhere within its data and drives the hands into the table,
-    # so how the errors grow after that says nothing (tracking itself: tests/control).
+    # bypassed 1 Hz filter would put the error at the full target distance at once)
     assert errors[0].max() < 0.05, errors[:5]
+    # the real guard never latched: the scripted motions touch nothing hard
+    assert not any(s[1] == "latched" for s in probe.status), sorted({s[2] for s in probe.status if s[1] == "latched"})
     assert any(np.abs(v).max() > 1e-3 for _, v in commands)  # it moves the robot
-    # after the policy died: holding, all joint velocities zero
-    assert t_kill < t_last_chunk + CHUNK_TIMEOUT
+    # after the policy died: the controller went on with its last chunk until the chunk timeout
+    # (in sim time), then held with all joint velocities zero
+    assert t_kill > t_last_chunk
+    before = [s for s in probe.status if t_last_chunk + 0.2 < s[0] < t_last_chunk + CHUNK_TIMEOUT - 0.3]
+    assert any(s[1] == "tracking" for s in before), sorted({(s[1], s[2]) for s in before})
     assert after and all(s[1] == "holding" for s in after), sorted({(s[1], s[2]) for s in after})
     assert held and all(np.abs(v).max() == 0.0 for v in held)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=False,
+    reason="open defect (issue 'The loop must be able to succeed'): in-process the scripted policy solves "
+    "lift_tray 20/20 through the same controller, but through the three processes the wrist forces rise to "
+    "65-880 N during the bimanual lift and the guard latches (0-1 of 3-4 episodes succeed); cause not found yet",
+)
+def test_the_scripted_policy_solves_lift_tray_through_the_three_processes(ros_env: dict[str, str],
+                                                                          tmp_path: Path) -> None:
+    """``mof sim --task lift_tray --policy scripted --episodes 1``: success, no guard latch (real limits)."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "mof_core.cli", "sim", "--task", "lift_tray", "--policy", "scripted",
+                           "--episodes", "1", "--out", str(tmp_path / "run"), "--json"],
+                          env=ros_env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=900)
+    logs = read_logs(tmp_path / "run" / "logs")
+    assert proc.returncode == 0, proc.stderr + logs[-4000:]
+    result = json.loads(proc.stdout)
+    report = f"{json.dumps(result['per_episode'])}\n{proc.stderr}\n{logs[-6000:]}"
+    assert (result["successes"], result["episodes"]) == (1, 1), report
+    assert result["guard_latches"] == 0 and result["peak_wrist_force_n"] < 120.0, report

@@ -95,10 +95,24 @@ def test_action_chunk_bad_inputs_are_named() -> None:
     with pytest.raises(ValueError, match="horizon\\*action_dim"):
         m.action_chunk_from_msg(msg)
     msg = m.action_chunk_to_msg(good, ["a", "b", "c"], 0.2, 0)
-    msg.frame_id = ""
     msg.header.frame_id = ""
-    with pytest.raises(ValueError, match="frame_id"):
+    with pytest.raises(ValueError, match=r"header\.frame_id"):
         m.action_chunk_from_msg(msg)
+
+
+def test_action_chunk_has_one_frame_field_and_documents_the_channel_names() -> None:
+    """header.frame_id is the chunk's frame (no second, top-level frame_id that could disagree)."""
+    from mof_msgs.msg import ActionChunk
+
+    from mof_core.action_space import ActionLayout
+    from mof_ros.recorder import message_definition
+
+    assert "frame_id" not in ActionChunk.get_fields_and_field_types()
+    msg = m.action_chunk_to_msg(np.zeros((2, 3)), ["a", "b", "c"], 0.2, 0, frame_id="world")
+    assert m.action_chunk_from_msg(msg).frame_id == "world"  # what the controller then refuses
+    names = ActionLayout.bimanual().channel_names
+    own = message_definition("mof_msgs/msg/ActionChunk").split("=" * 80)[0]
+    assert names[0] in own and names[-1] in own and "left_pos_x" not in own and "head_look_x" not in own
 
 
 @given(st.integers(1, 20), st.integers(1, 6), st.integers(0, 2**32 - 1))
@@ -241,3 +255,48 @@ def test_pointcloud_with_extra_fields_and_bad_layouts() -> None:
     msg.width = 5
     with pytest.raises(ValueError, match="bytes"):
         m.pointcloud_from_msg(msg)
+
+
+def test_object_poses_round_trip_and_match_scipy() -> None:
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, :3, :3] = Rotation.random(3, random_state=5).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(3, 3))
+    msg = m.object_poses_to_msg(["cup", "plate", "table"], poses, 1_500_000_000, "base")
+    assert msg.header.frame_id == "base" and list(msg.names) == ["cup", "plate", "table"]
+    o = msg.poses[1].orientation  # ROS order x, y, z, w, as scipy's
+    np.testing.assert_allclose(np.abs([o.x, o.y, o.z, o.w] @ Rotation.from_matrix(poses[1, :3, :3]).as_quat()), 1.0, atol=1e-12)
+    back = m.object_poses_from_msg(msg)
+    assert back.stamp_ns == 1_500_000_000 and back.frame_id == "base" and back.names == ("cup", "plate", "table")
+    np.testing.assert_allclose(back.poses, poses, atol=1e-12)
+    empty = m.object_poses_from_msg(m.object_poses_to_msg([], np.zeros((0, 4, 4)), 0))
+    assert empty.names == () and empty.poses.shape == (0, 4, 4)
+
+
+def test_object_poses_bad_inputs_are_named() -> None:
+    good = m.object_poses_to_msg(["tray"], np.eye(4)[None], 0)
+    with pytest.raises(ValueError, match="1 names but 2 poses"):
+        m.object_poses_to_msg(["tray"], np.tile(np.eye(4), (2, 1, 1)), 0)
+    with pytest.raises(ValueError, match="distinct"):
+        m.object_poses_to_msg(["tray", "tray"], np.tile(np.eye(4), (2, 1, 1)), 0)
+    sheared = np.eye(4)[None].copy()
+    sheared[0, 0, 1] = 0.5
+    with pytest.raises(ValueError, match="'tray'"):
+        m.object_poses_to_msg(["tray"], sheared, 0)
+    msg = m.object_poses_to_msg(["tray"], np.eye(4)[None], 0)
+    msg.poses[0].position.x = float("nan")
+    with pytest.raises(ValueError, match="'tray' is not finite"):
+        m.object_poses_from_msg(msg)
+    msg = m.object_poses_to_msg(["tray"], np.eye(4)[None], 0)
+    msg.poses[0].orientation.w = 0.0
+    with pytest.raises(ValueError, match="zero norm"):
+        m.object_poses_from_msg(msg)
+    good.header.frame_id = ""
+    with pytest.raises(ValueError, match="frame_id"):
+        m.object_poses_from_msg(good)
+    good.header.frame_id = "base"
+    good.names = ["tray", "cup"]
+    with pytest.raises(ValueError, match="2 names but 1 poses"):
+        m.object_poses_from_msg(good)

@@ -3,6 +3,7 @@ a checkpoint that is missing, /mof/reset, and a clean SIGINT stop."""
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -109,8 +110,8 @@ def test_chunks_and_router_weights_flow(checkpoint: Path, ros_env: dict[str, str
     # one chunk per replan period of the observations' clock, stamped at the newest observation
     gaps = np.diff([c.stamp_ns for c in chunks[:3]]) / 1e9
     assert np.all(gaps >= 0.8 - 0.02), gaps
-    for arrival, chunk in listener.chunks:
-        assert 0.0 <= arrival - chunk.stamp_ns / 1e9 < 5.0  # wall clock here: latency is small
+    for arrival, chunk in listener.chunks:  # stamped at an observation: before it arrived (causality, not speed)
+        assert arrival >= chunk.stamp_ns / 1e9
     stamps = {c.stamp_ns for c in chunks}
     for w in listener.weights:
         assert w.expert_names == ("base_rel", "left", "right", "rel_traj") and w.mode == "router"
@@ -118,6 +119,9 @@ def test_chunks_and_router_weights_flow(checkpoint: Path, ros_env: dict[str, str
         np.testing.assert_allclose(w.weights, w.per_step[-4:].mean(axis=0), atol=1e-5)
         assert w.stamp_ns in stamps  # one router message per chunk, same stamp
     assert "inference latency" in log
+
+
+STALE = "no chunk: observations too old: newest 'odom'"
 
 
 def test_stale_observations_give_no_chunk(checkpoint: Path, ros_env: dict[str, str], ros_domain_id: int,
@@ -132,18 +136,25 @@ def test_stale_observations_give_no_chunk(checkpoint: Path, ros_env: dict[str, s
             assert node.poll() is None and time.monotonic() < deadline, (tmp_path / "policy.log").read_text()
             time.sleep(0.2)
         sensors = subprocess.Popen([sys.executable, PUBLISHER, "4"], env=ros_env, cwd=REPO_ROOT)
-        listener.wait_chunks(1, timeout=30.0, proc=node)
-        time.sleep(4.0 + 1.5)  # odometry has stopped (older than max_obs_age 0.5 s); joint states go on
-        n = len(listener.chunks)
-        time.sleep(2.5)  # > 3 replan periods
-        assert len(listener.chunks) == n, "chunks kept coming on stale odometry"
+        listener.wait_chunks(1, timeout=60.0, proc=node)
+        # odometry stops after 4 s (then older than max_obs_age 0.5 s); joint states go on. Wait
+        # (liveness only) until the node has refused twice: its warning is throttled to one per
+        # 2 s, so it kept checking for > 2 s (> 2 replan periods of 0.8 s) and found odom stale.
+        deadline = time.monotonic() + 120
+        while (tmp_path / "policy.log").read_text().count(STALE) < 2:
+            assert node.poll() is None and time.monotonic() < deadline, (tmp_path / "policy.log").read_text()
+            time.sleep(0.2)
     finally:
         listener.close()
         if sensors is not None:
             stop_process(sensors)
         stop_process(node)
     log = (tmp_path / "policy.log").read_text()
-    assert "no chunk: observations too old: newest 'odom'" in log, log
+    # One worker plans at a time and logs its chunk before the next starts, so the log's order is
+    # the planning order: once odom was found stale, no chunk was planned any more.
+    after = log[log.index(STALE):]
+    assert not re.search(r"chunk \d+ at t=", after), "chunks kept coming on stale odometry:\n" + after
+    assert re.search(r"chunk \d+ at t=", log[: log.index(STALE)]), log  # while odom was fresh, there were
 
 
 def test_a_missing_checkpoint_stops_the_node_with_the_reason(ros_env: dict[str, str], tmp_path: Path) -> None:

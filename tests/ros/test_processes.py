@@ -1,14 +1,28 @@
-"""mof_ros.processes: private domain ids are exclusive, and children are stopped by PID."""
+"""mof_ros.processes and mof_ros.supervisor: private domain ids are exclusive, children are stopped
+by PID, and children die with their supervisor (death signal, watchdog pipe) when it is SIGKILLed.
+
+The bounds on how long a child may take to go are liveness timeouts (generous: the machine is
+shared), not speed assertions; each "dies" test has a control that shows the mechanism under
+test is what kills the child.
+"""
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from mof_ros.processes import held_domain_id, stop_process
+from mof_ros.processes import held_domain_id, process_alive, stop_process
+from tests.ros.rosutil import REPO_ROOT, wait_for_nodes
+
+#: liveness timeout for a child to go after its supervisor was killed (s).
+GONE_TIMEOUT = 30.0
 
 
 def test_a_held_domain_is_not_handed_out_twice(tmp_path: Path) -> None:
@@ -23,17 +37,145 @@ def test_a_held_domain_is_not_handed_out_twice(tmp_path: Path) -> None:
 
 
 def test_stop_process_interrupts_then_kills(tmp_path: Path) -> None:
-    polite = subprocess.Popen([sys.executable, "-c", "import time\ntry:\n time.sleep(60)\nexcept KeyboardInterrupt:\n raise SystemExit(0)"])
+    # each child says "ready" once its SIGINT disposition is in place (no sleep to "let it start")
+    polite = subprocess.Popen([sys.executable, "-c", "import time\ntry:\n print('ready', flush=True)\n time.sleep(60)\n"
+                               "except KeyboardInterrupt:\n raise SystemExit(0)"], stdout=subprocess.PIPE, text=True)
     stubborn = subprocess.Popen([sys.executable, "-c", "import signal, time, sys\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\nprint('ready', flush=True)\ntime.sleep(60)"],
                                 stdout=subprocess.PIPE, text=True)
     try:
-        assert stubborn.stdout is not None and stubborn.stdout.readline().strip() == "ready"
-        import time
-
-        time.sleep(0.5)  # let the polite child reach its sleep
-        assert stop_process(polite, timeout=10) == 0
+        for proc in (polite, stubborn):
+            assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        assert stop_process(polite, timeout=30) == 0
         assert stop_process(stubborn, timeout=1) == -9  # ignored SIGINT: killed
     finally:
         for proc in (polite, stubborn):
             if proc.poll() is None:
                 proc.kill()
+
+
+def _wait_gone(pids: list[int], timeout: float = GONE_TIMEOUT) -> float:
+    """Seconds until every pid is gone; AssertionError naming the live ones after ``timeout``."""
+    start = time.monotonic()
+    while any(process_alive(p) for p in pids):
+        alive = [p for p in pids if process_alive(p)]
+        assert time.monotonic() - start < timeout, f"still running {timeout} s after the supervisor died: {alive}"
+        time.sleep(0.05)
+    return time.monotonic() - start
+
+
+#: a supervisor process: starts one sleeping child (stdout to argv[1]) the way argv[2] says, prints its pid
+SUPERVISOR = r"""
+import os, subprocess, sys, time
+from mof_ros.processes import ParentPipe, die_with_parent
+log, how = sys.argv[1], sys.argv[2]
+child = "from mof_ros.processes import watch_parent\nimport time\nwatch_parent()\nprint('ready', flush=True)\ntime.sleep(600)"
+kwargs = {}
+if how == "death_signal":
+    kwargs["preexec_fn"] = die_with_parent()
+elif how == "pipe":
+    pipe = ParentPipe()
+    kwargs.update(env=pipe.child_env(dict(os.environ)), pass_fds=pipe.pass_fds)
+proc = subprocess.Popen([sys.executable, "-c", child], stdout=open(log, "w"), stderr=subprocess.STDOUT, **kwargs)
+print(proc.pid, flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.parametrize("how", ["death_signal", "pipe"])
+def test_a_child_dies_with_its_supervisor(how: str, tmp_path: Path) -> None:
+    """Each mechanism alone takes the child down when the supervisor is SIGKILLed; without either it lives on."""
+    pids: dict[str, int] = {}
+    logs = {}
+    for variant in (how, "neither"):
+        logs[variant] = tmp_path / f"{variant}.log"
+        sup = subprocess.Popen([sys.executable, "-c", SUPERVISOR, str(logs[variant]), variant], stdout=subprocess.PIPE,
+                               text=True, cwd=REPO_ROOT)
+        try:
+            assert sup.stdout is not None
+            pids[variant] = int(sup.stdout.readline())
+            deadline = time.monotonic() + 60
+            while "ready" not in logs[variant].read_text():  # the child runs (its watchdog started)
+                assert time.monotonic() < deadline and process_alive(pids[variant]), logs[variant].read_text()
+                time.sleep(0.05)
+            assert process_alive(pids[variant])  # alive while the supervisor lives
+        finally:
+            sup.send_signal(signal.SIGKILL)
+            sup.wait()
+    try:
+        _wait_gone([pids[how]])
+        if how == "pipe":  # the watchdog said why
+            assert "is gone: stopping" in logs[how].read_text()
+        # the control: a child started with neither mechanism outlives the killed supervisor
+        time.sleep(1.0)
+        assert process_alive(pids["neither"])
+    finally:
+        for pid in pids.values():
+            if process_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+#: a supervisor of real nodes: `NodeProcesses` with the stack's simulator and controller; prints their pids
+NODE_SUPERVISOR = r"""
+import json, os, sys, time
+from pathlib import Path
+from mof_ros import stack
+from mof_ros.supervisor import NodeProcesses
+names = ("sim_bridge_node", "controller_node")
+commands = {n: [*stack.node(n).executable(), *stack.node(n).ros_args(sim=True), *(["-p", "low_dim:=true"] if n == "sim_bridge_node" else [])]
+            for n in names}
+nodes = NodeProcesses(commands, dict(os.environ), Path(sys.argv[1]))
+nodes.start()
+print(json.dumps(nodes.pids()), flush=True)
+time.sleep(600)
+"""
+
+
+def _wait_spinning(domain_id: int, timeout: float) -> None:
+    """Until /clock (sim_bridge_node) and /wbc/status (controller_node) each delivered a message."""
+    import rclpy
+    from mof_msgs.msg import ControllerStatus
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    try:
+        node = rclpy.create_node("mof_test_spinning_probe", context=context)
+        seen: set[str] = set()
+        node.create_subscription(Clock, "/clock", lambda _m: seen.add("/clock"), 10)
+        node.create_subscription(ControllerStatus, "/wbc/status", lambda _m: seen.add("/wbc/status"), 10)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        deadline = time.monotonic() + timeout  # liveness only
+        while len(seen) < 2:
+            assert time.monotonic() < deadline, f"only {sorted(seen)} within {timeout} s"
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        context.try_shutdown()
+
+
+@pytest.mark.ros
+def test_nodes_die_when_their_supervisor_is_sigkilled(ros_env: dict[str, str], ros_domain_id: int,
+                                                      tmp_path: Path) -> None:
+    sup = subprocess.Popen([sys.executable, "-c", NODE_SUPERVISOR, str(tmp_path / "logs")], env=ros_env,
+                           stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+    pids: dict[str, int] = {}
+    try:
+        assert sup.stdout is not None
+        pids = json.loads(sup.stdout.readline())
+        wait_for_nodes(ros_domain_id, list(pids), timeout=90)  # both are in the graph ...
+        _wait_spinning(ros_domain_id, timeout=180)  # ... and built and spinning (they publish)
+        assert all(process_alive(p) for p in pids.values())
+    finally:
+        sup.send_signal(signal.SIGKILL)
+        sup.wait()
+    try:
+        took = _wait_gone(list(pids.values()))
+    finally:
+        for pid in pids.values():
+            if process_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    print(f"nodes gone {took:.2f} s after the supervisor's SIGKILL")
+    logs = "\n".join(p.read_text(errors="replace") for p in sorted((tmp_path / "logs").glob("*.log")))
+    assert "Traceback" not in logs and "fatal" not in logs, logs  # their own clean shutdown (SIGTERM), not a crash

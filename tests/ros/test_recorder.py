@@ -75,3 +75,93 @@ def test_unknown_topic_is_refused(tmp_path) -> None:
     with McapRecorder(tmp_path / "x.mcap", {"/odom": "nav_msgs/msg/Odometry"}) as rec:
         with pytest.raises(ValueError, match="/nope"):
             rec.write("/nope", b"", 0)
+
+
+_RECORDER_PROCESS = """
+import sys, rclpy
+from mof_ros.recorder import McapRecorder, TopicRecorder
+rclpy.init()
+node = rclpy.create_node("mof_test_crash_recorder")
+recorder = McapRecorder(sys.argv[1], {"/mof/router_weights": "mof_msgs/msg/RouterWeights"})
+TopicRecorder(node, recorder)
+recorder.add_metadata("episode", {"index": 0})
+print("recording", flush=True)
+rclpy.spin(node)
+"""
+
+
+def test_recording_killed_with_sigkill_is_readable_up_to_the_last_flush(tmp_path, ros_env, ros_domain_id) -> None:
+    """A recorder process killed with SIGKILL (no `close`, no summary) leaves a readable file.
+
+    The test publishes K messages, waits until the live file holds all K (the recorder flushes
+    at least once a second of wall time), kills the process, and reads back exactly those K.
+    """
+    import signal
+    import subprocess
+    import sys
+
+    import rclpy
+    from rclpy.context import Context
+
+    path = tmp_path / "run.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", _RECORDER_PROCESS, str(path)], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    context = Context()
+    rclpy.init(context=context, domain_id=ros_domain_id)
+    sent = 0
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "recording"
+        node = rclpy.create_node("mof_test_crash_publisher", context=context)
+        from mof_msgs.msg import RouterWeights
+
+        pub = node.create_publisher(RouterWeights, "/mof/router_weights", 100)
+        deadline = time.monotonic() + 30.0
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert pub.get_subscription_count() == 1, "the recorder never subscribed"
+        weights = np.full((2, 4), 0.25)
+        for sent in range(1, 41):
+            pub.publish(m.router_weights_to_msg(weights, ["a", "b", "c", "d"], "router", sent * 1_000_000))
+            time.sleep(0.01)
+        seen: list = []
+        while time.monotonic() < deadline and len(seen) < sent:
+            time.sleep(0.2)
+            seen = list(read_messages(path))  # the file is still being written: no summary yet
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        context.try_shutdown()
+    assert proc.returncode == -signal.SIGKILL
+    recovered = list(read_messages(path))
+    stamps = [msg.header.stamp.nanosec for _, _, msg in recovered]
+    assert stamps == [i * 1_000_000 for i in range(1, sent + 1)], "messages lost or reordered before the kill"
+    assert {topic for topic, _, _ in recovered} == {"/mof/router_weights"}
+    assert read_metadata(path, "episode") == [{"index": "0"}]
+
+
+def test_file_cut_inside_a_chunk_reads_the_chunks_before_it(tmp_path) -> None:
+    """A recording cut mid-chunk (a crash during a write) yields every message of the earlier chunks."""
+    from rclpy.serialization import serialize_message
+
+    path = tmp_path / "cut.mcap"
+    rec = McapRecorder(path, {"/mof/router_weights": "mof_msgs/msg/RouterWeights"}, flush_every_messages=10)
+    weights = np.full((2, 4), 0.25)
+    for i in range(25):  # chunks of 10, 10, then 5 still buffered
+        msg = m.router_weights_to_msg(weights, ["a", "b", "c", "d"], "router", i)
+        rec.write("/mof/router_weights", serialize_message(msg), 1_000 + i)
+    assert rec.flushed_count == 20
+    size_two_chunks = path.stat().st_size
+    rec.flush()
+    assert rec.flushed_count == 25
+    data = path.read_bytes()
+    recovered = []
+    for cut in range(size_two_chunks + 1, len(data), 7):  # the third chunk (or its index) cut anywhere
+        path.write_bytes(data[:cut])
+        with pytest.warns(UserWarning, match="incomplete record"):
+            got = [msg.header.stamp.nanosec for _, _, msg in read_messages(path)]
+        assert got in (list(range(20)), list(range(25))), cut  # whole chunks only, in order
+        recovered.append(len(got))
+    assert recovered[0] == 20 and recovered == sorted(recovered)  # a cut chunk is dropped, a whole one kept

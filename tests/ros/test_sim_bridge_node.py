@@ -1,6 +1,11 @@
 """sim_bridge_node in its own process: topics arrive in another process with the declared types
-and roughly the declared rates, images are real renders, commands move the robot, bad commands
-are refused (logged, not applied), and the reset / success services answer."""
+and their declared rates counted in sim time, images are real renders, commands move the robot,
+bad commands are refused (logged, not applied), the reset / success services answer, and it steps
+(publishes an advancing /clock) with ``use_sim_time:=true`` too.
+
+Nothing here measures wall-clock rates (the machine is shared): how much sim time passes per
+wall second is the node's business; what is checked is what happens per second of sim time.
+Wall-clock bounds are liveness timeouts only."""
 
 from __future__ import annotations
 
@@ -23,6 +28,10 @@ def _command(names, velocity, position):  # type: ignore[no-untyped-def]
     msg.velocity = [float(v) for v in velocity]
     msg.position = [float(p) for p in position]
     return msg
+
+
+def _seconds(stamp) -> float:  # type: ignore[no-untyped-def]
+    return stamp.sec + stamp.nanosec * 1e-9
 
 
 def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_path) -> None:
@@ -56,28 +65,49 @@ def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_pa
             for topic, typ in topics.items():
                 node.create_subscription(typ, topic, lambda m, t=topic: got.setdefault(t, []).append((time.monotonic(), m)), 10)
             cmd_pub = node.create_publisher(JointState, "/wbc/joint_command", 10)
+            sim_t = [0.0]  # the newest /clock (s of sim time)
+            node.create_subscription(Clock, "/clock", lambda m: sim_t.__setitem__(0, _seconds(m.clock)), 10)
 
-            def spin_for(seconds: float) -> None:
-                end = time.monotonic() + seconds
-                while time.monotonic() < end:
+            def spin_until(what: str, condition, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
+                deadline = time.monotonic() + timeout  # liveness only
+                while not condition():
+                    assert time.monotonic() < deadline, f"timed out waiting for {what}\n{read_logs(tmp_path / 'logs')}"
                     executor.spin_once(timeout_sec=0.01)
 
-            # Wait for the first messages on every topic, then measure rates over 3 s.
-            deadline = time.monotonic() + 30
-            while len(got) < len(topics) and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.05)
-            assert set(got) == set(topics), f"missing topics {set(topics) - set(got)}\n{read_logs(tmp_path / 'logs')}"
+            def spin_sim(seconds: float, each=None) -> None:  # type: ignore[no-untyped-def]
+                """Spin until ``seconds`` of sim time have passed (calling ``each`` every spin)."""
+                end = sim_t[0] + seconds
+                deadline = time.monotonic() + 60.0 + 10.0 * seconds  # liveness only
+                while sim_t[0] < end:
+                    assert time.monotonic() < deadline, f"sim time stopped at {sim_t[0]}\n{read_logs(tmp_path / 'logs')}"
+                    if each is not None:
+                        each()
+                    executor.spin_once(timeout_sec=0.01)
+
+            # Wait for the first messages on every topic, then count over 3 s of sim time.
+            spin_until("every topic", lambda: len(got) == len(topics))
             got.clear()
-            spin_for(3.0)
+            spin_until("a /clock", lambda: "/clock" in got)
+            t_start = sim_t[0]
+            spin_sim(3.0)
+            span = sim_t[0] - t_start
             for topic, typ in topics.items():
                 assert all(isinstance(m, typ) for _, m in got[topic]), topic
-            rate = {t: len(v) / 3.0 for t, v in got.items()}
-            # Declared: state topics 100 Hz, cameras 10 Hz; a 2-core machine shared with other
-            # tests gets "roughly": at least a third of it.
-            for t in ("/clock", "/joint_states", "/odom", "/left_ee/wrench", "/right_ee/wrench"):
-                assert rate[t] >= 33.0, (t, rate)
+            # State topics: one message each per tick, every stamp a /clock tick, stamps increasing;
+            # a tick advances at most max_catch_up (0.05 s) of sim time, so even a slowed simulation
+            # gives >= 20 per sim second (100 at real time); a loaded subscriber may miss a few.
+            clock_stamps = {_seconds(m.clock) for _, m in got["/clock"]}
+            for t in ("/joint_states", "/odom", "/left_ee/wrench", "/right_ee/wrench"):
+                stamps = [_seconds(m.header.stamp) for _, m in got[t]]
+                assert np.all(np.diff(stamps) > 0), t
+                assert len(set(stamps) & clock_stamps) >= 0.9 * len(stamps), t
+                assert len(stamps) >= 0.5 * 20.0 * span, (t, len(stamps), span)
+            # Cameras: rendered on a 0.1 s grid of sim time (camera_rate 10 Hz), whatever the wall rate.
             for t in [t for t in topics if t.startswith("/camera")]:
-                assert 3.0 <= rate[t] <= 13.0, (t, rate)
+                stamps = np.array([_seconds(m.header.stamp) for _, m in got[t]])
+                steps = np.diff(stamps) / 0.1
+                assert np.all(np.round(steps) >= 1) and np.all(np.abs(steps - np.round(steps)) < 0.05), (t, steps)
+                assert 0.5 * 10.0 * span <= len(stamps) <= 10.0 * span + 2, (t, len(stamps), span)
 
             js = got["/joint_states"][-1][1]
             assert set(rm.ACTUATED_JOINTS + rm.WHEEL_JOINTS + rm.GRIPPER_JOINTS) <= set(js.name)
@@ -95,11 +125,12 @@ def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_pa
                 pixels = np.frombuffer(bytes(img.data), dtype=np.uint8).reshape(84, 84, 3)
                 assert pixels.std() > 5.0, f"{cam} image is blank"
 
-            def head_position() -> float:
+            def head_position() -> tuple[float, float]:
+                """(sim time, head_0) of a joint state received from now on."""
                 got.pop("/joint_states", None)
-                spin_for(0.3)
+                spin_until("a joint state", lambda: "/joint_states" in got)
                 msg = got["/joint_states"][-1][1]
-                return float(msg.position[list(msg.name).index("head_0")])
+                return _seconds(msg.header.stamp), float(msg.position[list(msg.name).index("head_0")])
 
             names = list(rm.COMMAND_JOINTS)
             head = names.index("head_0")
@@ -107,23 +138,25 @@ def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_pa
             velocity[head] = 0.4
             position = np.zeros(len(names))
 
-            # A command with a NaN, and one with a joint missing: refused, the head stays put.
+            # A command with a NaN, and one with a joint missing, for 1 s of sim time: refused, the head stays put.
             bad_nan = velocity.copy()
             bad_nan[names.index("left_arm_3")] = float("nan")
-            start = head_position()
-            for _ in range(20):
+
+            def send_bad() -> None:
                 cmd_pub.publish(_command(names, bad_nan, position))
                 cmd_pub.publish(_command(names[:-1], velocity[:-1], position[:-1]))
-                spin_for(0.05)
-            assert abs(head_position() - start) < 0.01
 
-            # A valid command moves head_0 at about 0.4 rad/s (sim time).
-            start = head_position()
-            for _ in range(20):
-                cmd_pub.publish(_command(names, velocity, position))
-                spin_for(0.05)
-            moved = head_position() - start
-            assert moved > 0.1, moved
+            _, start = head_position()
+            spin_sim(1.0, send_bad)
+            assert abs(head_position()[1] - start) < 0.01
+
+            # A valid command for 1 s of sim time moves head_0 at about 0.4 rad/s of sim time.
+            t0, start = head_position()
+            spin_sim(1.0, lambda: cmd_pub.publish(_command(names, velocity, position)))
+            t1, end = head_position()
+            rate = (end - start) / (t1 - t0)
+            print(f"head_0 moved at {rate:.3f} rad/s of sim time over {t1 - t0:.2f} s")
+            assert 0.2 < rate < 0.45, (rate, t1 - t0)
 
             def call(service: str) -> Trigger.Response:
                 client = node.create_client(Trigger, service)
@@ -144,3 +177,44 @@ def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_pa
     logs = read_logs(tmp_path / "logs")
     assert "refused /wbc/joint_command" in logs and "not finite" in logs
     assert "Traceback" not in logs
+
+
+def test_sim_bridge_node_steps_with_use_sim_time(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """With use_sim_time:=true (as a launch file sets on every node) the simulator still steps:
+    /clock messages keep coming and their time advances (it steps on the steady clock)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+
+    cmd = [executable("sim_bridge_node"), "--ros-args", "--params-file", "config/sim_bridge.yaml",
+           "-p", "low_dim:=true", "-p", "use_sim_time:=true"]
+    with processes(cmd, env=ros_env, log_dir=tmp_path / "logs"):
+        wait_for_nodes(ros_domain_id, ["sim_bridge_node"], timeout=60)
+        context = Context()
+        rclpy.init(context=context, domain_id=ros_domain_id)
+        try:
+            node = rclpy.create_node("sim_time_probe", context=context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            clocks: list[float] = []
+            node.create_subscription(Clock, "/clock", lambda m: clocks.append(_seconds(m.clock)), 10)
+            deadline = time.monotonic() + 60  # liveness only
+            while len(clocks) < 100 and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+        finally:
+            context.try_shutdown()
+    assert len(clocks) >= 100, f"{len(clocks)} /clock messages\n{read_logs(tmp_path / 'logs')}"
+    assert np.all(np.diff(clocks) > 0) and clocks[-1] - clocks[0] > 0.5, clocks[:3] + clocks[-3:]
+
+
+def test_stamps_never_go_back_at_a_whole_second() -> None:
+    from sim_bridge.node import stamp_parts
+
+    assert stamp_parts(2.9999999996) == (3, 0)  # int() and the fraction apart gave (2, 0): 1 s back
+    assert stamp_parts(2.5) == (2, 500_000_000)
+    t, previous = 0.0, (-1, 0)
+    for _ in range(5000):  # 10 s of 2 ms steps, summed as the simulator sums them
+        t += 0.002
+        assert stamp_parts(t) > previous
+        previous = stamp_parts(t)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from mof_core import robot_model as rm
+from mof_core.control.base_drive import DifferentialDrive
 from sim_bridge.actuation import N_VELOCITY, JointCommand
 
 NAMES = list(rm.COMMAND_JOINTS)
@@ -88,7 +89,7 @@ def test_base_drives_and_turns_with_wheel_velocities(make_env) -> None:
     env.reset(0)
     start = env.base_pose()
     grip = np.array(env.task.initial_gripper)
-    right, left = rm.wheel_velocities(-0.2, 0.0)  # drive backwards, away from the table
+    right, left = DifferentialDrive.rby1().wheel_velocities(-0.2, 0.0)  # drive backwards, away from the table
     for _ in range(3):
         env.step(JointCommand(_velocity(right_wheel=right, left_wheel=left), grip), 0.1)
     # The wheel drivers ramp at 3.14 rad/s²: after 0.3 s the wheels turn at ~0.94 rad/s, not 2.
@@ -101,7 +102,7 @@ def test_base_drives_and_turns_with_wheel_velocities(make_env) -> None:
     assert moved[0, 3] == pytest.approx(-(0.2 * 2.3 - ramp_loss), rel=0.1)
     assert abs(moved[1, 3]) < 0.03
     assert env.base_twist()[0] == pytest.approx(-0.2, abs=0.02)
-    right, left = rm.wheel_velocities(0.0, 0.5)
+    right, left = DifferentialDrive.rby1().wheel_velocities(0.0, 0.5)
     yaw0 = np.arctan2(env.base_pose()[1, 0], env.base_pose()[0, 0])
     for _ in range(25):
         env.step(JointCommand(_velocity(right_wheel=right, left_wheel=left), grip), 0.1)

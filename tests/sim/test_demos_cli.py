@@ -43,3 +43,41 @@ def test_demos_refuses_evaluation_seeds_and_existing_output(tmp_path, capsys) ->
     (tmp_path / "y").mkdir()
     code = main(["demos", "--task", "lift_tray", "--episodes", "1", "--out", str(tmp_path / "y"), "--low-dim"])
     assert code == 2 and "exists" in capsys.readouterr().err
+
+
+def test_demos_are_executed_by_the_controller_with_the_base_driving(tmp_path, capsys) -> None:
+    """Serving: the base drives ~0.35 m to the table under the whole-body controller; what is
+    stored is what it executed: each action (odometry frame) is where the tool centre arrives."""
+    out = tmp_path / "serve"
+    code = main(["demos", "--task", "serving", "--episodes", "1", "--out", str(out), "--seed", "7", "--low-dim", "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["successes"] == summary["stored"] == 1 and summary["refused"] == 0
+    (episode,) = summary["per_episode"]
+    assert episode["peak_wrist_force_n"] < 60.0 and episode["base_travel_m"] > 0.25
+    store = EpisodeStore.open(out)
+    ep = store.episode(0)
+    assert {"objects/cup", "objects/plate", "objects/table"} <= set(ep)
+    base_x = ep["base_pose"][:, 0, 3]
+    assert base_x[-1] - base_x[0] > 0.25
+    lag = 2  # steps: the controller's 1 Hz low-pass
+    for side, arm in (("ee_left", slice(0, 3)), ("ee_right", slice(9, 12))):
+        reached = np.einsum("tij,tjk->tik", ep["base_pose"][lag:], ep[side][lag:])[:, :3, 3]
+        err = np.linalg.norm(ep["action"][:-lag, arm] - reached, axis=1)
+        # in the base frame instead of odometry the error would grow to the 0.3 m+ drive
+        assert float(np.median(err)) < 0.03 and float(np.max(err)) < 0.12, side
+
+
+def test_demos_refuse_episodes_over_the_wrist_force_limit(tmp_path, capsys) -> None:
+    out = tmp_path / "strict"
+    code = main(["demos", "--task", "lift_tray", "--episodes", "1", "--out", str(out), "--low-dim", "--json",
+                 "--max-wrist-force", "1.0"])  # fmt: skip
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    (episode,) = summary["per_episode"]
+    assert summary["successes"] == 1 and summary["stored"] == 0 and summary["refused"] == 1
+    assert episode["peak_wrist_force_n"] > 1.0 and "peak wrist force" in episode["refused"]
+    assert EpisodeStore.open(out).n_episodes == 0
+    code = main(["demos", "--task", "lift_tray", "--episodes", "1", "--out", str(tmp_path / "z"), "--low-dim",
+                 "--max-wrist-force", "0"])  # fmt: skip
+    assert code == 2 and "max-wrist-force" in capsys.readouterr().err

@@ -10,7 +10,9 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from mof_core import robot_model as rm
-from sim_bridge.ik import DampedLeastSquaresIK, pose_error, rotation_log, site_pose
+from mof_core.rotation import axis_angle_to_matrix as rotation_exp
+from mof_core.rotation import matrix_to_axis_angle as rotation_log
+from sim_bridge.ik import DampedLeastSquaresIK, pose_error, site_pose
 from sim_bridge.model import SimModelConfig, load_model
 
 vectors = st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 1e-3)
@@ -65,7 +67,5 @@ def test_dls_reaches_a_reachable_bimanual_target() -> None:
 @settings(max_examples=50, deadline=None)
 @given(vectors, st.floats(0.0, 3.0))
 def test_rotation_exp_matches_scipy(axis, angle) -> None:  # type: ignore[no-untyped-def]
-    from sim_bridge.ik import rotation_exp
-
     w = np.asarray(axis) / np.linalg.norm(axis) * angle
     assert np.allclose(rotation_exp(w), Rotation.from_rotvec(w).as_matrix(), atol=1e-9)

@@ -1,5 +1,6 @@
 """sim_bridge.scripted: interpolation math, the 20-D action layout, and that the recorded
-action of each step is the target the tracked robot is at then (action i ↔ time t_i)."""
+action of each step is the target the tracked robot is at then (action i ↔ time t_i), one step
+per action period of sim time."""
 
 from __future__ import annotations
 
@@ -58,12 +59,18 @@ def test_waypoint_validation() -> None:
 @pytest.mark.parametrize("task", ["lift_tray", "serving"])
 def test_recorded_actions_are_the_targets_of_their_own_step(task, make_env) -> None:  # type: ignore[no-untyped-def]
     env = make_env(task)
+    env.reset(seed=2)
+    t_start = env.time
     record = ScriptedDemo(env).run(seed=2, record=True, images=False)
     ep = record.arrays()
     n = record.length
-    assert n * ACTION_DT == pytest.approx(sum(1 for _ in range(n)) * 0.2)
+    # One recorded step per action period of simulated time, and the whole plan recorded.
+    assert env.time - t_start == pytest.approx(n * ACTION_DT, abs=1e-6)
+    assert 0.8 * env.task.time_limit <= n * ACTION_DT <= env.task.time_limit
+    assert record.peak_wrist_force > 0.5  # the hands carry something: the sensor is read
     assert {k: v.shape[0] for k, v in ep.items()} == dict.fromkeys(ep, n)
     assert ep["action"].shape == (n, 20) and ep["ee_left"].shape == (n, 4, 4) and ep["joint_pos"].shape == (n, 22)
+    assert all(ep[f"objects/{name}"].shape == (n, 4, 4) for name in env.task.objects)
     # Achieved tool-centre position in the odometry frame at step k vs the target for t_k.
     errors = []
     for k in range(n):

@@ -1,5 +1,6 @@
 """Each task: its success check holds after the scripted demonstration and not after a
-do-nothing rollout; randomization is seeded and varies; evaluation seeds are held out."""
+do-nothing rollout; randomization is seeded and varies; evaluation seeds are held out; its
+objects are bodies with meaningful poses; its phases read only a WorldView."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import pytest
 from sim_bridge.actuation import JointCommand
 from sim_bridge.scripted import ScriptedDemo
 from sim_bridge.tasks import EVAL_SEEDS, TASKS, TRAIN_SEEDS, is_eval_seed
+from sim_bridge.tasks.plan import ObservationView
 
 SEEDS = {"lift_tray": (3, 11), "serving": (5,), "pouring": (7,)}
 
@@ -47,3 +49,39 @@ def test_evaluation_seeds_are_held_out() -> None:
 def test_reset_refuses_negative_seed(make_env) -> None:
     with pytest.raises(ValueError, match="seed"):
         make_env("lift_tray").reset(-1)
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_objects_are_bodies_and_tables_are_their_top_surface(task, make_env) -> None:  # type: ignore[no-untyped-def]
+    env = make_env(task)
+    env.reset(6)
+    m, d = env.model, env.data
+    poses = env.task.object_poses(m, d)
+    assert tuple(poses) == env.task.objects and len(env.task.objects) >= 1
+    for name, world in poses.items():
+        assert np.allclose(world[:3, 3], d.xpos[m.body(name).id])
+    if "table" in poses:
+        # The table's pose is the centre of its top surface: the top geom's upper face.
+        top = m.geom("table_top").id
+        surface = d.geom_xpos[top] + d.geom_xmat[top].reshape(3, 3) @ np.array([0.0, 0.0, m.geom_size[top][2]])
+        assert np.allclose(poses["table"][:3, 3], surface, atol=1e-9)
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_phases_read_the_same_from_an_observation(task, make_env) -> None:  # type: ignore[no-untyped-def]
+    """Each phase of the plan resolves to the same waypoints from the SimEnv and from the
+    observation dict of the same instant."""
+    env = make_env(task)
+    obs = env.reset(9)
+    view = ObservationView(obs)
+    for live, seen in zip(env.task.phases(), env.task.phases(), strict=True):
+        a, b = live(env), seen(view)
+        assert len(a) == len(b) >= 1
+        for wa, wb in zip(a, b, strict=True):
+            assert wa.duration == wb.duration and wa.gripper == wb.gripper
+            assert wa.base_forward == pytest.approx(wb.base_forward, abs=1e-9)
+            for side in ("left", "right"):
+                ta, tb = getattr(wa, side), getattr(wb, side)
+                assert (ta is None) == (tb is None)
+                if ta is not None:
+                    assert np.allclose(ta, tb, atol=1e-9)

@@ -1,0 +1,182 @@
+"""sim_bridge.closed_loop: SimEnv + WholeBodyController (the sim's parameter files) + a chunk
+policy in lockstep on sim time. Everything is counted in sim time; nothing is timed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mof_core.action_space import ActionLayout
+from sim_bridge.closed_loop import (
+    ClosedLoop,
+    ClosedLoopConfig,
+    LearnedPolicy,
+    sim_controller_config,
+    transform_actions,
+)
+from sim_bridge.scripted_policy import ScriptedPolicy, encode_action
+
+SEED = 1_000_003
+CYCLE = 0.01
+
+
+def test_scripted_lift_tray_succeeds_through_the_controller_and_is_recorded(make_env) -> None:
+    env = make_env("lift_tray")
+    loop = ClosedLoop("lift_tray", ScriptedPolicy("lift_tray"), ClosedLoopConfig(zero_latency=True, record=True), env=env)
+    result = loop.run_episode(SEED)
+    assert result.success and not result.guard_latched, result.to_dict()
+    assert result.first_over_limit_s is None and result.peak_wrist_force_n < 60.0
+    # Ended early, on success, like `mof sim`; one chunk every 1.6 s of sim time, handed over at
+    # its stamp (no latency), none refused.
+    assert result.duration_s < loop.episode_time
+    stamps = np.array([s for s, _ in result.chunk_times])
+    np.testing.assert_allclose(np.diff(stamps), 1.6, atol=1e-6)
+    assert result.chunks == len(stamps) == int(np.ceil(result.duration_s / 1.6 - 1e-9)) and result.chunks_refused == 0
+    assert all(abs(h - s) < 1e-9 for s, h in result.chunk_times)
+    arrays = result.arrays()
+    n = arrays["action"].shape[0]
+    assert n == round(result.duration_s / 0.2) or n == round(result.duration_s / 0.2) + 1
+    for key in ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos", "objects/tray", "wrench"):
+        assert arrays[key].shape[0] == n, key
+    # The recorded action is the target for its step, in the odometry frame: the tool centre
+    # (world = base_pose · ee) follows it to within the low-pass filter's lag, a few cm (the
+    # frame itself is checked on the driving serving task in test_demos_cli).
+    layout = ActionLayout.bimanual()
+    lag = 2  # steps (0.4 s: the 1 Hz filter's time constant is 0.16 s)
+    for side, key in (("left", "ee_left"), ("right", "ee_right")):
+        target = arrays["action"][:-lag, layout.arm(side).position]
+        reached = np.einsum("tij,tjk->tik", arrays["base_pose"][lag:], arrays[key][lag:])[:, :3, 3]
+        assert float(np.median(np.linalg.norm(target - reached, axis=1))) < 0.03, side
+    # Grippers: open at the start, closed on the handles at the end (channels 18, 19).
+    assert np.all(arrays["action"][0, 18:] == 0.0) and np.all(arrays["action"][-1, 18:] == 1.0)
+
+
+def test_inference_latency_delays_the_hand_over_in_sim_time(make_env) -> None:
+    env = make_env("lift_tray")
+    config = ClosedLoopConfig(fixed_latency_s=0.25, episode_time=3.5)
+    result = ClosedLoop("lift_tray", ScriptedPolicy("lift_tray"), config, env=env).run_episode(SEED)
+    assert [round(s, 6) for s, _ in result.chunk_times] == [0.0, 1.6, 3.2]
+    # Handed over at the first control cycle at or after stamp + latency.
+    for stamp, handed in result.chunk_times:
+        assert handed - stamp == pytest.approx(0.25, abs=CYCLE + 1e-9)
+    assert result.duration_s == pytest.approx(3.5, abs=CYCLE)
+
+
+class PressIntoTable:
+    """Drives the right hand straight down at 0.5 m/s (into the tray and table below it)."""
+
+    def __init__(self) -> None:
+        self.layout = ActionLayout.bimanual()
+        self._start: tuple[float, np.ndarray, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        self._start = None
+
+    def plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        base, t = obs["base_pose"], float(obs["time"])
+        if self._start is None:
+            self._start = (t, base @ obs["ee_left"], base @ obs["ee_right"])
+        t0, left, right = self._start
+        base_inv = np.linalg.inv(base)
+        rows = []
+        for i in range(16):
+            target = right.copy()
+            target[2, 3] -= min(0.6, 0.5 * (t + 0.2 * i - t0))
+            rows.append(encode_action(self.layout, base_inv @ left, base_inv @ target, (0.0, 0.0)))
+        return np.array(rows)
+
+
+def test_the_guard_latches_in_the_cycle_of_the_first_over_limit_wrench(make_env) -> None:
+    env = make_env("lift_tray")
+    guard = sim_controller_config().guard
+    assert (guard.force_limit_n, guard.torque_limit_nm) == (120.0, 12.0)  # the real robot's limits
+    result = ClosedLoop("lift_tray", PressIntoTable(), ClosedLoopConfig(zero_latency=True, episode_time=2.0), env=env).run_episode(SEED)
+    assert result.guard_latched and result.first_over_limit_s is not None and result.guard_latch_time_s is not None
+    assert 0.0 <= result.guard_latch_time_s - result.first_over_limit_s <= CYCLE + 1e-9
+    assert "right wrist" in result.guard_reason and not result.success
+    # Latched: no chunk was planned after it (the loop stops asking; the controller holds).
+    assert all(s <= result.guard_latch_time_s for s, _ in result.chunk_times)
+
+
+def _tiny_policy():  # type: ignore[no-untyped-def]
+    from mof_core.normalizer import FrameNormalizer
+    from mof_core.policy import build_policy, preset
+
+    torch.manual_seed(0)
+    config = preset("tiny")
+    policy = build_policy(config)
+    rng = np.random.default_rng(0)
+    layout = config.action_layout
+    normalizer = FrameNormalizer.fit(layout, {f: rng.uniform(-0.5, 0.5, (64, layout.dim)) for f in config.frames_needed})
+    policy.set_normalizer(normalizer)
+    return policy.eval()
+
+
+def test_a_learned_policy_runs_through_the_policy_runner(make_env) -> None:
+    torch.set_num_threads(1)
+    env = make_env("lift_tray")
+    policy = LearnedPolicy(_tiny_policy())
+    config = ClosedLoopConfig(zero_latency=True, episode_time=3.3)
+    result = ClosedLoop("lift_tray", policy, config, env=env).run_episode(SEED)
+    # The runner's window is stamped with the newest observation: the chunk's stamp is its
+    # planning time on the 100 Hz state grid, every 1.6 s.
+    assert [round(s, 6) for s, _ in result.chunk_times] == [0.0, 1.6, 3.2]
+    assert len(result.router_weights) == 3 and result.expert_names
+    for weights in result.router_weights:
+        assert weights.shape[1] == len(result.expert_names)
+        np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-4)
+    summary = result.to_dict()
+    assert len(summary["router_weights_per_chunk"]) == 3
+
+
+def test_transform_actions_moves_poses_and_keeps_grippers() -> None:
+    layout = ActionLayout.bimanual()
+    rng = np.random.default_rng(0)
+    poses = []
+    for _ in range(2):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        pose = np.eye(4)
+        pose[:3, :3] = q * np.sign(np.linalg.det(q))
+        pose[:3, 3] = rng.normal(size=3)
+        poses.append(pose)
+    action = encode_action(layout, poses[0], poses[1], (0.3, 0.7))
+    transform = np.eye(4)
+    transform[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    transform[:3, 3] = (1.0, 2.0, 0.5)
+    moved = transform_actions(action[None], transform)[0]
+    np.testing.assert_allclose(moved, encode_action(layout, transform @ poses[0], transform @ poses[1], (0.3, 0.7)), atol=1e-12)
+    np.testing.assert_allclose(transform_actions(moved, np.linalg.inv(transform)), action, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [{"replan_period": 0.0}, {"action_dt": -0.2}, {"episode_time": float("nan")},
+                                 {"fixed_latency_s": -0.1}])  # fmt: skip
+def test_config_refuses_bad_timing(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        ClosedLoopConfig(**bad)  # type: ignore[arg-type]
+
+
+class RefusesTwice:
+    """Refuses its first two plans (as a runner refuses stale observations), then plans."""
+
+    def __init__(self) -> None:
+        self.inner = ScriptedPolicy("lift_tray")
+        self.calls = 0
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.calls = 0
+
+    def plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        self.calls += 1
+        if self.calls <= 2:
+            raise ValueError("observations are stale")
+        return self.inner.plan(obs)
+
+
+def test_a_refused_plan_is_retried_after_the_nodes_check_period(make_env) -> None:
+    env = make_env("lift_tray")
+    config = ClosedLoopConfig(zero_latency=True, episode_time=0.5)
+    result = ClosedLoop("lift_tray", RefusesTwice(), config, env=env).run_episode(SEED)
+    assert result.plans_refused == 2 and all("stale" in r for r in result.refusals)
+    assert [round(s, 6) for s, _ in result.chunk_times] == [0.1]  # two retries 0.05 s apart
