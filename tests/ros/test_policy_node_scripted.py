@@ -116,7 +116,9 @@ def test_scripted_policy_node_plans_from_the_live_state_of_the_simulator(ros_env
     gaps = np.diff([c.stamp_ns for c in listener.chunks[:n_before_reset]]) / 1e9  # a reset plans at once
     # one chunk per replan period of sim time: a chunk is due REPLAN after the last one's stamp and
     # is stamped at its newest observation, at most max_obs_age (0.5 s) older than the clock
-    assert np.all(gaps >= REPLAN - 0.5) and np.all(gaps > 0), gaps
+    # (the last gap may already be the reset's immediate replan: the reset can land before the
+    # count of chunks before it is taken)
+    assert np.all(gaps[:-1] >= REPLAN - 0.5) and np.all(gaps > 0), gaps
     # the script's first target is where the hands are: the FK of /joint_states, base frame
     left = listener.chunks[n_before_reset].actions[0]
     np.testing.assert_allclose(left[layout.arms[0].position], reference.ee_pose_base("left")[:3, 3], atol=1e-2)
