@@ -49,6 +49,12 @@ controller_node:
       odom_max_yaw_rate_rad_s: 2.0
       odom_jump_margin_m: 0.02
       odom_jump_margin_rad: 0.05
+      # Carry joint states and odometry forward from their stamps to the cycle's time with the
+      # controller's own commands since (a Smith predictor; mof_core/control/latency.py).
+      latency_compensation: true
+      # Command transport latency (s): commands sent this long before a reading's stamp are
+      # not in it yet either.
+      command_latency_s: 0.0
     filter:
       # First-order low-pass on the interpolated targets (Hz).
       cutoff_hz: 1.0

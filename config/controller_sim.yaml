@@ -9,3 +9,8 @@ controller_node:
       # impacts trip the 120 N guard; replaying the scripted demonstrations through the controller
       # then fails, and succeeds with it off (docs/controller.md). On hardware keep it on.
       enabled: false
+    inputs:
+      # A command reaches the simulator on its next 10 ms tick after the DDS hop: carry the state
+      # forward over that too (mof_core/control/latency.py; docs/controller.md, "Latency
+      # compensation": harmless in lockstep, needed with tens of ms of transport delay).
+      command_latency_s: 0.02

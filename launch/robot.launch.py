@@ -1,8 +1,8 @@
 """``ros2 launch mof_ros robot.launch.py checkpoint:=/path/to/ckpt``: controller + policy on a robot.
 
-The nodes come from `mof_ros.stack` (those marked ``on_robot``: everything but the simulator),
-with their parameter files from share/mof_ros/config/ and without the simulation overrides; they
-run on the system clock. Every topic the two nodes use is a launch argument (default: the
+The nodes come from `mof_ros.stack` (`stack.launch_nodes`: those marked ``on_robot``, everything
+but the simulator), with their parameter files from share/mof_ros/config/ and without the
+simulation overrides; they run on the system clock. Every topic the two nodes use is a launch argument (default: the
 stack's name) and remapped, so a robot driver with other topic names needs no code change, e.g.
 ``joint_states:=/rby1/joint_states odom:=/rby1/odom``. The camera images are named by the
 policy's ``camera_topic_template`` (``{camera}`` is replaced by each camera the checkpoint reads),
@@ -21,8 +21,6 @@ from launch_ros.actions import Node
 from launch import LaunchDescription
 from mof_ros import stack
 
-#: the nodes this launch starts: the stack's robot part, in start order.
-SELECTED = [n for n in stack.NODES if n.on_robot]
 SIM = False
 #: launch argument -> the topic (or service) it remaps, for every name the two nodes use.
 TOPICS = {
@@ -55,19 +53,6 @@ def generate_launch_description() -> LaunchDescription:
         "policy_node": {"checkpoint": LaunchConfiguration("checkpoint"), "device": LaunchConfiguration("device"),
                         "camera_topic_template": LaunchConfiguration("camera_topic_template")},
     }
-    nodes = [
-        Node(
-            package=stack.PACKAGE,
-            executable=n.name,
-            name=n.name,
-            output="screen",
-            parameters=[
-                *[str(path) for path in n.params_paths(sim=SIM, config_dir=config)],
-                {"use_sim_time": SIM and n.sim_time},
-                overrides.get(n.name, {}),
-            ],
-            remappings=remappings,
-        )
-        for n in SELECTED
-    ]
+    nodes = [Node(**node, remappings=remappings)
+             for node in stack.launch_nodes(sim=SIM, config_dir=config, overrides=overrides)]
     return LaunchDescription([*arguments, *nodes])

@@ -1,4 +1,4 @@
-"""The `mof` command line tool: offline work (demos, train, eval, bench, sim).
+"""The `mof` command line tool: offline work (demos, train, eval, experiment, bench, sim).
 
 Each subcommand lives in its own module, imported only when it is used, so that `mof bench
 controller` does not pay for importing torch and `mof train` does not import MuJoCo. A
@@ -22,6 +22,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("mof_core.train.eval_cli", "evaluate a checkpoint offline on an episode store"),
     "sim": ("mof_ros.sim_cli", "run the whole loop in simulation (sim + controller + policy)"),
     "rollout": ("sim_bridge.rollout_cli", "closed-loop evaluation in one process (sim + controller + policy)"),
+    "experiment": ("mof_core.experiments.experiment_cli",
+                   "train variants on the same demos and compare their closed-loop success (the paper's tables)"),
 }
 
 #: `mof bench <target>` -> (module, help).

@@ -33,9 +33,8 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
 
 from mof_core import rotation
+from mof_core.analysis.router_plot import LATE_PHASE_STEPS, late_phase_weights
 
-#: how many of the last denoising steps the late-phase router mean averages (paper, App. Router).
-LATE_PHASE_STEPS = 4
 #: tolerance on "sums to 1" for router weights carried as float32.
 WEIGHT_SUM_TOL = 1e-4
 _NS = 1_000_000_000
@@ -175,17 +174,14 @@ ROUTER_MODES = ("router", "uniform", "single")
 
 
 def late_phase_mean(per_step: np.ndarray, late_steps: int = LATE_PHASE_STEPS) -> np.ndarray:
-    """Mean of the last ``late_steps`` rows of ``per_step`` (steps, experts), renormalised to 1.
-
-    ``w̄ = (1/L) Σ_{k=K-L}^{K-1} w_k`` with L = min(late_steps, K). Each row sums to 1, so the mean
-    does too; renormalising only removes float rounding.
-    """
+    """`mof_core.analysis.router_plot.late_phase_weights` of one chunk's (steps, experts) weights,
+    renormalised to 1 (each row sums to 1, so the mean does too; this only removes rounding)."""
     per_step = np.asarray(per_step, dtype=np.float64)
     if per_step.ndim != 2 or per_step.shape[0] < 1 or per_step.shape[1] < 1:
         raise ValueError(f"per_step must be (steps >= 1, experts >= 1), got shape {per_step.shape}")
     if late_steps < 1:
         raise ValueError(f"late_steps must be >= 1, got {late_steps}")
-    mean = per_step[-min(late_steps, per_step.shape[0]) :].mean(axis=0)
+    mean = late_phase_weights(per_step, int(late_steps))
     return mean / mean.sum()
 
 

@@ -14,15 +14,27 @@
   2. A watchdog pipe (`ParentPipe`, any POSIX system): the supervisor keeps the write end of a
      pipe, each child inherits the read end (its number in ``$MOF_PARENT_FD``); the write end
      closes whenever the supervisor process ends, however it ends, so the child's
-     `watch_parent` thread reads end-of-file and stops its process (SIGTERM to itself, then
-     ``os._exit`` after a grace period if the clean stop hangs). It also covers what the death
-     signal misses: a supervisor whose starting thread ends while the process lives on is not
-     dead, and a child that reset its death signal is still watched.
+     `watch_parent` thread reads end-of-file and stops its process (SIGTERM to itself, the
+     clean stop). It also covers what the death signal misses: a supervisor whose starting
+     thread ends while the process lives on is not dead, and a child that reset its death
+     signal is still watched.
+
+How long a child takes to go is bounded, not left to the machine's load: the watchdog arms a
+hard exit ``WATCHDOG_GRACE_S`` after it sees the supervisor's death (`faulthandler`'s timer, a
+C thread that needs no GIL: it prints every thread's stack, where the stop hung, then
+``_exit(1)``), and a supervised node stopped by SIGTERM (both means send that; the supervisor's
+orderly stop sends SIGINT) exits once its clean stop is done, without tearing the interpreter
+down (`exit_without_teardown`, `mof_ros.runtime.run_node`): that teardown (the final garbage
+collection over torch's and MuJoCo's objects, libtorch's static destructors) took 0.5-3.7 s on
+a loaded 2-core machine, the clean stop of a spinning node itself <= 0.1 s (docs/loop.md). The
+node does not wait for the pipe: the kernel sends the death signal when the supervisor's
+starting thread ends, and closes the pipe only when its last thread has.
 """
 
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import fcntl
 import os
 import random
@@ -34,6 +46,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
+from typing import NoReturn
 
 DOMAIN_LOCK_DIR = Path(os.environ.get("MOF_DOMAIN_LOCK_DIR", "/tmp/mof-ros-domains"))
 
@@ -78,8 +91,12 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
 _PR_SET_PDEATHSIG = 1
 #: environment variable naming the child's read end of the watchdog pipe.
 PARENT_FD_ENV = "MOF_PARENT_FD"
-#: seconds a child waits, after SIGTERM to itself, before it exits hard (its clean stop hung).
-WATCHDOG_GRACE_S = 10.0
+#: seconds a child's clean stop may take after its supervisor died before the watchdog ends the
+#: process hard (``_exit(1)``). A spinning node stops in <= 0.1 s; a node still being built when
+#: the supervisor dies (MuJoCo model, checkpoint, imports) finishes building first, 2.6 s measured
+#: on a loaded 2-core machine. 3 s keeps "no node left 5 s after the supervisor's SIGKILL"
+#: (issue 13) with room for the scheduler.
+WATCHDOG_GRACE_S = 3.0
 
 
 def die_with_parent(sig: signal.Signals = signal.SIGTERM) -> Callable[[], None] | None:
@@ -137,9 +154,12 @@ def watch_parent(
 
     ``fd`` defaults to ``$MOF_PARENT_FD`` (removed from the environment, so grandchildren do not
     think they are watched); None when there is none (a node started by hand). On end-of-file
-    it calls ``on_parent_gone`` (default: SIGTERM to this process, the node's clean shutdown)
-    and, if the process still lives ``grace_s`` later, exits with status 1.
+    it arms the hard exit (``grace_s`` later: every thread's stack to stderr, then exit status
+    1, see module doc) and calls ``on_parent_gone`` (default: SIGTERM to this process, the
+    node's clean shutdown).
     """
+    if grace_s <= 0:
+        raise ValueError(f"grace_s must be > 0 s, got {grace_s}")
     if fd is None:
         value = os.environ.pop(PARENT_FD_ENV, "")
         if not value:
@@ -165,14 +185,33 @@ def watch_parent(
                 data = b""
             if not data:
                 break
-        print(f"mof: the supervisor of pid {os.getpid()} is gone: stopping", file=sys.stderr, flush=True)
+        print(f"mof: the supervisor of pid {os.getpid()} is gone: stopping (hard exit in {grace_s:g} s if the "
+              "stop hangs)", file=sys.stderr, flush=True)
+        try:  # armed before the stop starts: a C timer, so it fires even while Python code holds the GIL
+            faulthandler.dump_traceback_later(grace_s, exit=True)
+            armed = True
+        except (AttributeError, OSError, RuntimeError, ValueError):  # no stderr with a file descriptor
+            armed = False
         (on_parent_gone or stop)()
-        time.sleep(grace_s)
-        os._exit(1)
+        if not armed:
+            time.sleep(grace_s)
+            os._exit(1)
 
     thread = threading.Thread(target=run, name="mof-parent-watchdog", daemon=True)
     thread.start()
     return thread
+
+
+def exit_without_teardown(code: int) -> NoReturn:
+    """Flush stdout and stderr and end the process now (``os._exit``: no atexit handlers, no teardown).
+
+    For a supervised child whose clean stop is done after a SIGTERM (see module doc); anything
+    else exits the ordinary way.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        with suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 def process_alive(pid: int) -> bool:

@@ -4,12 +4,18 @@ Jazzy raises `rclpy.executors.ExternalShutdownException` from `spin` when the co
 down by a signal handler (Ctrl-C / SIGINT, SIGTERM); a node's `main()` must treat that, and
 `KeyboardInterrupt`, as a clean stop: destroy the node, shut the context down once, exit 0.
 A node started by a supervisor with a watchdog pipe (`mof_ros.processes.watch_parent`) sends
-itself SIGTERM when the supervisor dies, and so takes the same clean stop.
+itself SIGTERM when the supervisor dies (the kernel's death signal is SIGTERM too), and so takes
+the same clean stop; a supervised node stopped by SIGTERM then exits at once, without the
+interpreter's teardown (it took seconds; the supervisor's own orderly stop is SIGINT and exits the
+ordinary way), and a stop that hangs is ended by the watchdog's hard exit (`mof_ros.processes`).
 """
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
+import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -34,10 +40,15 @@ def run_node(
     from rclpy.impl.implementation_singleton import rclpy_implementation
 
     from mof_ros.parameters import ParameterError, check_params_files
-    from mof_ros.processes import watch_parent
+    from mof_ros.processes import exit_without_teardown, watch_parent
 
     argv = list(sys.argv if args is None else args)
     exe = argv[0].rsplit("/", 1)[-1] if argv else "node"
+    # started by a supervisor (`mof sim`): stop (SIGTERM, the clean stop below) when it dies
+    watch = watch_parent()
+    terminated = threading.Event()
+    if watch is not None:  # before rclpy.init: rclpy's SIGTERM handler (the clean stop) calls the one it finds
+        signal.signal(signal.SIGTERM, lambda _signum, _frame: terminated.set())
     try:  # a missing or malformed --params-file: one line, not rcl's RCLError traceback
         check_params_files(argv)
         rclpy.init(args=argv)
@@ -47,13 +58,13 @@ def run_node(
     except rclpy_implementation.RCLError as exc:  # another argument rcl refuses
         print(f"[{exe}] bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr, flush=True)
         return 2
-    # started by a supervisor (`mof sim`): stop (SIGTERM, the clean stop below) when it dies
-    watch_parent()
     node = None
+    executor = None
     code = 0
     try:
         node = make_node()
-        if not rclpy.ok():  # a signal came while the node was being built: stop before spinning
+        # a signal came while the node was being built (or a SIGTERM before rclpy's handler was in place)
+        if not rclpy.ok() or terminated.is_set():
             raise ExternalShutdownException()
         executor = executor_factory() if executor_factory is not None else SingleThreadedExecutor()
         executor.add_node(node)
@@ -68,8 +79,41 @@ def run_node(
         else:  # a signal shut the context down while the node was being built: a stop, not a failure
             code = 0
     finally:
+        if executor is not None:
+            drain_executor(executor)
         if node is not None:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+    if terminated.is_set():  # supervised and told to go (its supervisor died): stopped cleanly, now go at once
+        try:  # close the ROS log file (~/.ros/log): the exit below skips its flush at process exit
+            rclpy_implementation.rclpy_logging_fini()
+        except Exception:  # logging was never configured, or is already closed: nothing to flush
+            pass
+        exit_without_teardown(code)
     return code
+
+
+def drain_executor(executor: Executor, timeout_sec: float = 5.0) -> None:
+    """Wait for callbacks still running on an executor's worker threads, and collect their results.
+
+    `spin` returns (a signal shut the context down) while a `MultiThreadedExecutor`'s workers may
+    still run callbacks; destroying the node under them makes them fail, and each failure is
+    printed at exit as "The following exception was never retrieved". rclpy's `Executor.shutdown`
+    does not wait for them (Jazzy), so this waits for the worker pool and retrieves each handler's
+    exception; those are shutdown races, not faults. A single-threaded executor has no workers.
+    """
+    pool = getattr(executor, "_executor", None)  # MultiThreadedExecutor's ThreadPoolExecutor (private)
+    handlers = list(getattr(executor, "_futures", ()))
+    try:
+        executor.shutdown(timeout_sec=0)
+    except Exception:  # an executor already shut down, or a context gone: nothing left to stop
+        pass
+    if pool is not None:
+        pool.shutdown(wait=False)  # no new work; what is queued or running finishes
+    deadline = time.monotonic() + timeout_sec  # a callback stuck for longer is left to the exit
+    while any(not h.done() for h in handlers) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for handler in handlers:
+        if handler.done():
+            handler.exception()  # marks it retrieved; a callback that raised after the stop

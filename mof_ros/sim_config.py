@@ -1,15 +1,16 @@
 """What one `mof sim` run does: its configuration, where its checkpoint is, and its node command lines.
 
 The node list, executables and parameter files come from `mof_ros.stack` (shared with the launch
-files); this module adds what a run sets on top: the task, the cameras the policy reads (the sim
-renders only those), and the policy (a checkpoint, or the task's scripted demonstrator).
+files); this module adds what a run sets on top: the task (and what it sets on the controller,
+`sim_bridge.tasks.controller_overrides`), the cameras the policy reads (the sim renders only
+those), and the policy (a checkpoint, or the task's scripted demonstrator).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from mof_ros import stack
 
@@ -102,28 +103,25 @@ def task_time_limit(task: str) -> float:
     return float(TASKS[task].time_limit)
 
 
-def _fixed_base(task: str) -> bool:
-    from sim_bridge.tasks import TASKS
-
-    return bool(TASKS[task].fixed_base) if task in TASKS else False
-
-
 def node_commands(cfg: SimRunConfig) -> dict[str, list[str]]:
     """The stack's node command lines for this run, in start order (sim time; the sim publishes /clock)."""
-    extra: dict[str, list[str]] = {
-        "sim_bridge_node": ["-p", f"task:={cfg.task}"],
-        # A fixed-base task's base stays put (`Task.fixed_base`): the controller drives only the
-        # upper body, as the in-process loop does (sim_bridge.closed_loop).
-        "controller_node": ["-p", "ik.base_enabled:=false"] if _fixed_base(cfg.task) else [],
-        "policy_node": ["-p", f"replan_period:={cfg.replan_period}", "-p", f"num_threads:={cfg.policy_threads}"],
-    }
+    from sim_bridge.tasks import controller_overrides, make_task
+
+    sim_bridge: dict[str, Any] = {"task": cfg.task}
     if cfg.cameras:
-        extra["sim_bridge_node"] += ["-p", "low_dim:=false",
-                                     "-p", f"cameras:=[{','.join(repr(c) for c in cfg.cameras)}]"]
+        sim_bridge.update(low_dim=False, cameras=list(cfg.cameras))
     else:
-        extra["sim_bridge_node"] += ["-p", "low_dim:=true"]  # the policy uses no images: no rendering
+        sim_bridge["low_dim"] = True  # the policy uses no images: no rendering
+    policy: dict[str, Any] = {"replan_period": cfg.replan_period, "num_threads": cfg.policy_threads}
     if cfg.policy == "scripted":
-        extra["policy_node"] += ["-p", "policy:=scripted", "-p", f"task:={cfg.task}"]
+        policy.update(policy="scripted", task=cfg.task)
     else:
-        extra["policy_node"] += ["-p", f"checkpoint:={cfg.checkpoint}", "-p", f"device:={cfg.device}"]
-    return {n.name: [*n.executable(), *n.ros_args(sim=True), *extra.get(n.name, [])] for n in stack.NODES}
+        policy.update(checkpoint=str(cfg.checkpoint), device=cfg.device)
+    overrides = {
+        "sim_bridge_node": sim_bridge,
+        # what the task sets on the controller (a fixed-base task: the upper body only), as the
+        # in-process loop (sim_bridge.closed_loop.sim_controller_config) and sim.launch.py do
+        "controller_node": controller_overrides(make_task(cfg.task)),
+        "policy_node": policy,
+    }
+    return stack.commands(sim=True, overrides=overrides)

@@ -1,19 +1,23 @@
 """The node stack in one place: which nodes make up the system, their executables and parameter files.
 
-`mof sim` (through `mof_ros.sim_config`) and the launch files (``launch/*.launch.py``) both take
-the node list from here, so the two cannot drift: a node, an executable or a parameter file is
-added here once. Parameter files are given in order (a later file overrides an earlier one);
-``sim_params_files`` are added only in simulation (the MuJoCo overrides of the paper's real-robot
-settings). ``sim_time``: the node runs on the simulator's /clock in simulation
-(``use_sim_time:=true``); the simulator itself publishes that clock and steps on the steady
-clock whatever its own ``use_sim_time`` says.
+`mof sim` (through `mof_ros.sim_config`, `commands`) and the launch files (``launch/*.launch.py``,
+`launch_nodes`) both build their nodes from here, so the two cannot drift: a node, an executable
+or a parameter file is added here once, and a run's own parameters (``overrides``: node name →
+ROS parameter name → value) are given to both in the same form. Parameter files are given in
+order (a later file overrides an earlier one); ``sim_params_files`` are added only in simulation
+(the MuJoCo overrides of the paper's real-robot settings). ``sim_time``: the node runs on the
+simulator's /clock in simulation (``use_sim_time:=true``); the simulator itself publishes that
+clock and steps on the steady clock whatever its own ``use_sim_time`` says. In simulation the
+whole stack runs; on a robot only the ``on_robot`` nodes (controller + policy).
 """
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 #: where `colcon build` puts the console scripts (what `ros2 run mof_ros <executable>` starts).
@@ -77,8 +81,68 @@ NODES: tuple[StackNode, ...] = (
 NODE_NAMES: tuple[str, ...] = tuple(n.name for n in NODES)
 
 
+#: a run's parameters on top of the files: node name → ROS parameter name → value.
+Overrides = Mapping[str, Mapping[str, Any]]
+
+
 def node(name: str) -> StackNode:
     for n in NODES:
         if n.name == name:
             return n
     raise KeyError(f"no node {name!r} in the stack; known: {list(NODE_NAMES)}")
+
+
+def selected(sim: bool) -> tuple[StackNode, ...]:
+    """The nodes a run starts, in start order: the whole stack in simulation, else the robot part."""
+    return NODES if sim else tuple(n for n in NODES if n.on_robot)
+
+
+def _checked(sim: bool, overrides: Overrides) -> tuple[StackNode, ...]:
+    nodes = selected(sim)
+    unknown = sorted(set(overrides) - {n.name for n in nodes})
+    if unknown:
+        raise ValueError(f"parameters for nodes {unknown} that this run does not start: {[n.name for n in nodes]}")
+    return nodes
+
+
+def parameter_arg(value: Any) -> str:
+    """A parameter value as ``-p name:=<text>`` reads it (YAML): ``true``, ``1.6``, ``['a','b']``."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(repr(v) if isinstance(v, str) else parameter_arg(v) for v in value) + "]"
+    if isinstance(value, (str, int, float)):
+        return str(value)
+    raise ValueError(f"parameter value {value!r} is not a bool, number, string or list of them")
+
+
+def parameter_args(values: Mapping[str, Any]) -> list[str]:
+    """ROS parameter name → value as command-line arguments: ``-p name:=value`` each."""
+    return [arg for name, value in values.items() for arg in ("-p", f"{name}:={parameter_arg(value)}")]
+
+
+def commands(sim: bool, overrides: Overrides) -> dict[str, list[str]]:
+    """Each node's command line, in start order: executable, parameter files, sim time, ``overrides``."""
+    return {n.name: [*n.executable(), *n.ros_args(sim=sim), *parameter_args(overrides.get(n.name, {}))]
+            for n in _checked(sim, overrides)}
+
+
+def launch_nodes(sim: bool, config_dir: Path, overrides: Overrides) -> list[dict[str, Any]]:
+    """The keyword arguments of each launch_ros ``Node(...)`` of a launch file, in start order.
+
+    ``config_dir``: the installed share/mof_ros/config/. The parameters: the node's files, then its
+    sim time, then ``overrides`` (values may be launch substitutions, resolved at launch)."""
+    return [
+        {
+            "package": PACKAGE,
+            "executable": n.name,
+            "name": n.name,
+            "output": "screen",
+            "parameters": [
+                *[str(path) for path in n.params_paths(sim=sim, config_dir=config_dir)],
+                {"use_sim_time": sim and n.sim_time},
+                dict(overrides.get(n.name, {})),
+            ],
+        }
+        for n in _checked(sim, overrides)
+    ]

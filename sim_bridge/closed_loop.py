@@ -23,7 +23,8 @@ What runs is what the three ROS nodes run, without ROS and without the wall cloc
 
 A chunk policy is anything with ``reset()`` and ``plan(obs) -> (actions (H, dim), info)`` (or
 just the actions), the actions in the base frame of ``obs`` (``obs`` is `SimEnv.observation`).
-It may also have ``observe(env)`` (called every control cycle: `LearnedPolicy` feeds its
+It may also have ``seed(seed)`` (called after ``reset`` with the episode's seed: `LearnedPolicy`
+seeds its sampling noise), ``observe(env)`` (called every control cycle: `LearnedPolicy` feeds its
 `PolicyRunner` the way ``policy_node`` is fed), ``needs_images`` (cameras to render),
 ``channel_names`` (its action layout; default the 20-D bimanual one) and ``finished(obs)``
 (whether its plan is over: with ``stop_when_finished`` the episode ends there, as a scripted
@@ -43,7 +44,7 @@ convention), plus both wrist wrenches at t_k.
 
 from __future__ import annotations
 
-import dataclasses
+import collections
 import math
 import time
 from collections.abc import Sequence
@@ -59,6 +60,7 @@ from mof_core.control.config import DEFAULT_YAML, SIM_YAML, ControllerConfig
 from mof_core.control.controller import LATCHED, WholeBodyController
 from sim_bridge.actuation import JointCommand
 from sim_bridge.sim_env import SimEnv
+from sim_bridge.tasks import Task, controller_overrides, make_task
 
 #: `mof sim` gives an episode this many times the task's own time limit (mof_ros.sim_cli).
 TIME_LIMIT_FACTOR = 2.0
@@ -78,15 +80,20 @@ class ChunkPolicy(Protocol):
     def plan(self, obs: dict[str, np.ndarray]) -> Any: ...
 
 
-def sim_controller_config(fixed_base: bool = False) -> ControllerConfig:
-    """The controller's configuration in simulation: the files `mof sim` gives controller_node.
-
-    ``fixed_base`` (`Task.fixed_base`): the base stays put and only the upper body moves
-    (``ik.base_enabled = false``), which `mof sim` also passes to controller_node for such a task."""
+def sim_controller_config(task: str | Task | None = None) -> ControllerConfig:
+    """The controller's configuration in simulation: the files `mof sim` gives controller_node, and
+    for ``task`` (a name or a Task; None: no task) the parameters the task sets on top
+    (`sim_bridge.tasks.controller_overrides`: a fixed-base task runs with ``ik.base_enabled =
+    false``), as `mof sim` and sim.launch.py pass them to controller_node."""
     config = ControllerConfig.from_yaml(DEFAULT_YAML, SIM_YAML)
-    if fixed_base:
-        config = dataclasses.replace(config, ik=dataclasses.replace(config.ik, base_enabled=False))
-    return config
+    if task is None:
+        return config
+    flat = config.to_flat()
+    overrides = controller_overrides(make_task(task))
+    unknown = sorted(set(overrides) - set(flat))
+    if unknown:
+        raise ValueError(f"task {task!r} overrides controller parameters {unknown} that do not exist")
+    return ControllerConfig.from_flat({**flat, **overrides})
 
 
 @dataclass(frozen=True)
@@ -106,6 +113,12 @@ class ClosedLoopConfig:
     stop_when_finished: bool = False
     #: Record observations, actions and wrenches at the action rate.
     record: bool = False
+    #: Transport delays (s, rounded to control cycles) of the three-process loop: the controller
+    #: sees the joint states, odometry and wrenches of ``state_delay_s`` ago (stamped with their
+    #: own time), and the simulator applies a command ``command_delay_s`` after the controller
+    #: computed it. 0: lockstep. ``mof sim`` on a loaded machine measures tens of ms for each.
+    state_delay_s: float = 0.0
+    command_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("replan_period", "action_dt"):
@@ -116,6 +129,10 @@ class ClosedLoopConfig:
             raise ValueError(f"ClosedLoopConfig.fixed_latency_s must be >= 0 s or None, got {self.fixed_latency_s!r}")
         if self.episode_time is not None and not (math.isfinite(self.episode_time) and self.episode_time > 0):
             raise ValueError(f"ClosedLoopConfig.episode_time must be > 0 s or None, got {self.episode_time!r}")
+        for name in ("state_delay_s", "command_delay_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0 <= value <= 1.0):
+                raise ValueError(f"ClosedLoopConfig.{name} must be in [0, 1] s, got {value!r}")
 
 
 @dataclass
@@ -281,6 +298,13 @@ class LearnedPolicy:
         self.runner.reset()
         self._next_camera = -math.inf
 
+    def seed(self, seed: int) -> None:
+        """Seed the sampling noise (torch's global generator, which the policy draws from), so an
+        episode's result depends on its seed only, not on which worker ran which episodes before."""
+        import torch
+
+        torch.manual_seed(seed)
+
     def observe(self, env: SimEnv) -> None:
         stamp_ns = round(env.time * 1e9)
         names, position, _ = env.joint_state()
@@ -301,6 +325,17 @@ class LearnedPolicy:
         info = {"stamp": chunk.stamp_ns / 1e9, "router_weights": chunk.router_per_step,
                 "expert_names": chunk.expert_names, "latency_s": chunk.latency_s}  # fmt: skip
         return chunk.actions, info
+
+
+@dataclass
+class _State:
+    """What sim_bridge_node publishes in one cycle: joint states, base pose, both wrenches."""
+
+    time: float
+    names: tuple[str, ...]
+    position: np.ndarray
+    base_pose: np.ndarray
+    wrench: np.ndarray
 
 
 @dataclass
@@ -329,7 +364,7 @@ class ClosedLoop:
         self.policy = policy
         cameras = tuple(getattr(policy, "needs_images", ()) or ())
         self.env = env if env is not None else SimEnv(task, SimModelConfig(cameras=cameras))
-        self.controller_config = controller_config or sim_controller_config(bool(self.env.task.fixed_base))
+        self.controller_config = controller_config or sim_controller_config(self.env.task)
         missing = [c for c in cameras if c not in self.env.config.cameras]
         if missing:
             raise ValueError(f"the policy observes cameras {missing} that the SimEnv does not render")
@@ -338,6 +373,8 @@ class ClosedLoop:
         self.pin_model = rm.build_pinocchio_model(self.controller_config.model_path or None)
         self._cycle = self.controller_config.dt
         self._images = bool(self.env.config.cameras)
+        self._state_delay_cycles = round(self.config.state_delay_s / self._cycle)
+        self._command_delay_cycles = round(self.config.command_delay_s / self._cycle)
 
     @property
     def episode_time(self) -> float:
@@ -345,19 +382,28 @@ class ClosedLoop:
             return self.config.episode_time
         return TIME_LIMIT_FACTOR * float(self.env.task.time_limit)
 
-    def _feed(self, controller: WholeBodyController, t: float) -> tuple[float, float, np.ndarray]:
+    def _feed(
+        self, controller: WholeBodyController, t: float, in_transit: collections.deque[_State]
+    ) -> tuple[float, float, np.ndarray]:
+        """Measure the state at t, hand the controller the one ``state_delay_s`` old; the live peaks."""
         env = self.env
         names, position, _ = env.joint_state()
-        controller.set_joint_state(t, names, position)
-        controller.set_odom(t, env.base_pose())
         peak_f, peak_t = 0.0, 0.0
         wrench = np.zeros(12)
         for k, side in enumerate(("left", "right")):
             force, torque = env.wrench.compute(env.data, side)
-            controller.set_wrench(side, t, force, torque)
             wrench[6 * k : 6 * k + 3], wrench[6 * k + 3 : 6 * k + 6] = force, torque
             peak_f = max(peak_f, float(np.linalg.norm(force)))
             peak_t = max(peak_t, float(np.linalg.norm(torque)))
+        in_transit.append(_State(t, tuple(names), position.copy(), env.base_pose().copy(), wrench.copy()))
+        while len(in_transit) > self._state_delay_cycles + 1:
+            in_transit.popleft()
+        if len(in_transit) > self._state_delay_cycles:  # nothing has arrived yet in the first cycles
+            state = in_transit[0]
+            controller.set_joint_state(state.time, state.names, state.position)
+            controller.set_odom(state.time, state.base_pose)
+            for k, side in enumerate(("left", "right")):
+                controller.set_wrench(side, state.time, state.wrench[6 * k : 6 * k + 3], state.wrench[6 * k + 3 : 6 * k + 6])
         return peak_f, peak_t, wrench
 
     def run_episode(self, seed: int) -> EpisodeResult:
@@ -366,6 +412,9 @@ class ClosedLoop:
         cpu0 = time.process_time()
         env.reset(seed)
         policy.reset()
+        seed_policy = getattr(policy, "seed", None)
+        if seed_policy is not None:  # its sampling noise too: an episode is a function of its seed
+            seed_policy(int(seed))
         controller = WholeBodyController(config=self.controller_config, model=self.pin_model)
         observe = getattr(policy, "observe", None)
         finished = getattr(policy, "finished", None) if cfg.stop_when_finished else None
@@ -395,9 +444,11 @@ class ClosedLoop:
         base_first = base_prev.copy()
         travel = 0.0
         t = t_start
+        states: collections.deque[_State] = collections.deque()
+        commands: collections.deque[JointCommand | None] = collections.deque()
         for cycle in range(n_cycles):
             t = env.time
-            f, tq, wrench = self._feed(controller, t)
+            f, tq, wrench = self._feed(controller, t, states)
             peak_f, peak_t = max(peak_f, f), max(peak_t, tq)
             if over_at is None and (f > guard.force_limit_n or tq > guard.torque_limit_nm):
                 over_at = t - t_start
@@ -453,10 +504,9 @@ class ClosedLoop:
             if latched_at is None and out.status.mode == LATCHED:
                 latched_at = t - t_start
                 guard_reason = out.status.reason
-            if out.command_valid:
-                env.step(JointCommand(out.velocity.copy(), out.gripper.copy()), duration=self._cycle)
-            else:
-                env.step(None, duration=self._cycle)
+            commands.append(JointCommand(out.velocity.copy(), out.gripper.copy()) if out.command_valid else None)
+            # in transit for command_delay_s; before the first arrives the simulator has none
+            env.step(commands.popleft() if len(commands) > self._command_delay_cycles else None, duration=self._cycle)
             base_now = env.base_pose()[:2, 3]
             travel += float(np.linalg.norm(base_now - base_prev))
             base_prev = base_now.copy()

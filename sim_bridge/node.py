@@ -26,6 +26,7 @@ source of /clock; its stamps are the simulation's time either way).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 
@@ -113,6 +114,7 @@ class SimBridgeNode(Node):
         self.create_service(Trigger, "/sim/task_success", self._on_success)
         self.refused = 0
         self.accepted = 0
+        self._refusal_logged: dict[str, float] = {}
         self._wall0 = time.monotonic()
         self._sim0 = self.env.time
         self._report_wall = self._wall0
@@ -166,10 +168,24 @@ class SimBridgeNode(Node):
             command = JointCommand.from_message(list(msg.name), list(msg.velocity), list(msg.position))
         except ValueError as exc:
             self.refused += 1
-            self.get_logger().warning(f"refused /wbc/joint_command (not applied): {exc}", throttle_duration_sec=1.0)
+            self._warn_refusal(str(exc))
             return
         self.accepted += 1
         self.env.set_command(command)
+
+    def _warn_refusal(self, reason: str) -> None:
+        """Log a refused command, at most once a second per distinct reason.
+
+        A single call-site throttle would let one kind of bad command (say, a joint missing)
+        hide another (a NaN) that arrives within the same second; each reason is reported.
+        """
+        now = time.monotonic()
+        if now - self._refusal_logged.get(reason, -math.inf) < 1.0:
+            return
+        if len(self._refusal_logged) > 64:  # reasons carry joint names; keep the table bounded
+            self._refusal_logged.clear()
+        self._refusal_logged[reason] = now
+        self.get_logger().warning(f"refused /wbc/joint_command (not applied): {reason}")
 
     # --------------------------------------------------------------------------- stepping
     def _tick(self) -> None:

@@ -50,6 +50,11 @@ class RolloutSpec:
     replan_period: float = 1.6
     episode_time: float | None = None
     device: str = "cpu"
+    #: transport delays of the three-process loop (`ClosedLoopConfig.state_delay_s`, ``command_delay_s``)
+    state_delay_s: float = 0.0
+    command_delay_s: float = 0.0
+    #: ``section.key=value`` overrides of the controller's parameter files (`ControllerConfig.with_overrides`)
+    controller_overrides: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.policy not in (CHECKPOINT, SCRIPTED):
@@ -61,6 +66,16 @@ class RolloutSpec:
                 raise ValueError(f"--latency must be a number of seconds >= 0, got {self.fixed_latency_s!r}")
             if self.zero_latency:
                 raise ValueError("give either --latency S or --zero-latency, not both")
+        for flag, value in (("--state-delay", self.state_delay_s), ("--command-delay", self.command_delay_s)):
+            if not (math.isfinite(value) and 0 <= value <= 1.0):
+                raise ValueError(f"{flag} must be in [0, 1] s, got {value!r}")
+
+
+def build_controller_config(spec: RolloutSpec) -> Any:
+    """`mof sim`'s controller configuration for the task, with the spec's overrides."""
+    from sim_bridge.closed_loop import sim_controller_config
+
+    return sim_controller_config(spec.task).with_overrides(spec.controller_overrides)
 
 
 def build_loop(spec: RolloutSpec) -> Any:
@@ -76,8 +91,9 @@ def build_loop(spec: RolloutSpec) -> Any:
         assert spec.checkpoint is not None
         policy = LearnedPolicy.from_checkpoint(spec.checkpoint, spec.device, spec.replan_period)
     config = ClosedLoopConfig(replan_period=spec.replan_period, zero_latency=spec.zero_latency,
-                              fixed_latency_s=spec.fixed_latency_s, episode_time=spec.episode_time)  # fmt: skip
-    return ClosedLoop(spec.task, policy, config)
+                              fixed_latency_s=spec.fixed_latency_s, episode_time=spec.episode_time,
+                              state_delay_s=spec.state_delay_s, command_delay_s=spec.command_delay_s)  # fmt: skip
+    return ClosedLoop(spec.task, policy, config, controller_config=build_controller_config(spec))
 
 
 _LOOP: Any = None
@@ -185,6 +201,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--replan-period", type=float, default=1.6, help="sim seconds between chunks (default 1.6)")
     parser.add_argument("--episode-time", type=float, default=None, help="sim seconds per episode (default 2x the task's)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--state-delay", type=float, default=0.0, metavar="S",
+                        help="the controller sees the state S seconds late (the ROS transport; default 0)")
+    parser.add_argument("--command-delay", type=float, default=0.0, metavar="S",
+                        help="the simulator applies each command S seconds late (default 0)")
+    parser.add_argument("--controller-set", dest="controller_overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="override a controller parameter (e.g. ik.ee_gain=0.05)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -195,7 +217,10 @@ def run(args: argparse.Namespace) -> int:
         spec = RolloutSpec(task=args.task, policy=args.policy, checkpoint=args.checkpoint,
                            zero_latency=args.zero_latency, fixed_latency_s=args.latency,
                            replan_period=args.replan_period,
-                           episode_time=args.episode_time, device=args.device)  # fmt: skip
+                           episode_time=args.episode_time, device=args.device,
+                           state_delay_s=args.state_delay, command_delay_s=args.command_delay,
+                           controller_overrides=tuple(args.controller_overrides))  # fmt: skip
+        build_controller_config(spec)  # a bad override fails here, before any worker starts
         seeds = eval_seeds(args.seed, args.episodes)
         if args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")

@@ -1,31 +1,70 @@
 """Router weights over task progress: the paper's Fig. 4 / App. "Router Analysis" plot.
 
-For each episode, the late-phase router weights of every chunk (mean over the last 4 denoising
-steps, see `mof_ros.messages.late_phase_mean`) are placed at the chunk's task progress
+For each episode, the late-phase router weights of every chunk (window)
+
+    w̄ = (1/L) Σ_{k=K−L}^{K−1} w_k,   L = min(4, K)   (the last 4 of the K denoising steps;
+                                                    `late_phase_weights`)
+
+are placed at the chunk's task progress
 
     progress = (t_chunk − t_start) / (t_end − t_start) ∈ [0, 1],
 
-where t_start / t_end are the episode's first and last chunk stamps (an episode with a single
-chunk sits at progress 0). Each episode is linearly interpolated onto a common progress grid;
-the across-episode mean is the bold line, the episodes the faint lines, and the dotted line marks
-the uniform weight 1/n_experts.
+where t_start / t_end are the episode's span (``span_ns``: a rollout's start and end, so the last
+chunk sits before 1) or, without one, its first and last chunk stamps (an episode with a single
+chunk then sits at progress 0). `RouterEpisode.from_rollout` builds one from a closed-loop
+rollout (`sim_bridge.closed_loop.EpisodeResult`: per chunk a (steps, experts) array, the chunk
+stamps and the episode's duration); `RouterEpisode.from_progress` from per-window weights with
+their progress (the paper's replay over demonstrations). Each episode is linearly interpolated
+onto a common progress grid; the across-episode mean is the bold line, the episodes the faint
+lines, and the dotted line marks the uniform weight 1/n_experts. The router modulation amplitude
+and its correlation with MoF-MoE's advantage are in `mof_core.analysis.router_modulation`.
 """
+
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
+
+#: the paper's late phase: the last 4 of the 16 DDIM steps (App. "Router Analysis").
+LATE_PHASE_STEPS = 4
+_NS = 1_000_000_000
+
+
+def late_phase_weights(per_step: Any, late_steps: int = LATE_PHASE_STEPS) -> np.ndarray:
+    """(..., K, E) router weights of every denoising step → (..., E): the mean of the last
+    min(late_steps, K) steps (rows on the simplex stay on it)."""
+    w = np.asarray(per_step, dtype=np.float64)
+    if w.ndim < 2 or w.shape[-2] < 1 or w.shape[-1] < 1:
+        raise ValueError(f"router weights must be (..., denoising steps >= 1, experts >= 1), got shape {w.shape}")
+    if not isinstance(late_steps, int) or isinstance(late_steps, bool) or late_steps < 1:
+        raise ValueError(f"late_steps must be an integer >= 1, got {late_steps!r}")
+    return w[..., -min(late_steps, w.shape[-2]):, :].mean(axis=-2)
+
+
+class RolloutRouterRecord(Protocol):
+    """What `RouterEpisode.from_rollout` reads of a closed-loop episode (the fields of
+    `sim_bridge.closed_loop.EpisodeResult`)."""
+
+    duration_s: float
+    #: (stamp, hand-over time) of every chunk handed to the controller, s from the episode's start
+    chunk_times: list[tuple[float, float]]
+    #: (denoising steps, experts) of every planned chunk, in planning order
+    router_weights: list[np.ndarray]
 
 
 @dataclass(frozen=True)
 class RouterEpisode:
-    """The router weights of one episode: ``stamps_ns`` (N,), ``weights`` (N, n_experts)."""
+    """The router weights of one episode: ``stamps_ns`` (N,), ``weights`` (N, n_experts), and
+    optionally the episode's ``span_ns`` (start, end) in the stamps' clock (module docstring)."""
 
     stamps_ns: np.ndarray
     weights: np.ndarray
+    span_ns: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         stamps = np.asarray(self.stamps_ns, dtype=np.int64)
@@ -38,16 +77,56 @@ class RouterEpisode:
             raise ValueError("router weights contain non-finite values")
         if np.any(np.abs(weights.sum(axis=1) - 1.0) > 1e-3):
             raise ValueError("every chunk's router weights must sum to 1")
+        if self.span_ns is not None:
+            start, end = (int(v) for v in self.span_ns)
+            if not end > start:
+                raise ValueError(f"span_ns must be (start, end) with end > start, got {self.span_ns}")
+            if stamps.min() < start or stamps.max() > end:
+                raise ValueError(f"chunk stamps [{stamps.min()}, {stamps.max()}] ns lie outside the episode's "
+                                 f"span_ns {self.span_ns}")
+            object.__setattr__(self, "span_ns", (start, end))
         order = np.argsort(stamps, kind="stable")
         object.__setattr__(self, "stamps_ns", stamps[order])
         object.__setattr__(self, "weights", weights[order])
 
+    @classmethod
+    def from_progress(cls, progress: Any, per_step: Any, late_steps: int = LATE_PHASE_STEPS) -> RouterEpisode:
+        """Windows at task progress ``progress`` (N,) in [0, 1] with router weights ``per_step``
+        (N, denoising steps, experts): their late-phase weights, the progress kept to 1 ns of a
+        1 s span."""
+        p = np.asarray(progress, dtype=np.float64)
+        if p.ndim != 1 or not np.all(np.isfinite(p)) or np.any((p < 0) | (p > 1)):
+            raise ValueError(f"progress must be a 1-D array of values in [0, 1], got {np.asarray(progress)!r}")
+        w = np.asarray(per_step, dtype=np.float64)
+        if w.ndim != 3 or w.shape[0] != p.size:
+            raise ValueError(f"per_step must be (N={p.size} windows, denoising steps, experts), got shape {w.shape}")
+        return cls(np.round(p * _NS).astype(np.int64), late_phase_weights(w, late_steps), span_ns=(0, _NS))
+
+    @classmethod
+    def from_rollout(cls, record: RolloutRouterRecord, late_steps: int = LATE_PHASE_STEPS) -> RouterEpisode:
+        """A closed-loop episode: the i-th planned chunk's weights at the i-th hand-over's stamp,
+        over the span [0, duration]. A chunk planned but never handed over (the episode ended
+        while it waited out its latency) has no stamp in ``chunk_times`` and is left out."""
+        n = min(len(record.chunk_times), len(record.router_weights))
+        if n == 0:
+            raise ValueError("the rollout recorded no chunk with router weights (a policy without a router, or no chunk)")
+        duration = float(record.duration_s)
+        if not (np.isfinite(duration) and duration > 0):
+            raise ValueError(f"the rollout's duration_s must be > 0, got {record.duration_s!r}")
+        stamps = np.asarray([record.chunk_times[i][0] for i in range(n)], dtype=np.float64)
+        shapes = {np.shape(record.router_weights[i]) for i in range(n)}
+        if len(shapes) != 1 or len(next(iter(shapes))) != 2:
+            raise ValueError(f"router_weights must be one (denoising steps, experts) shape for every chunk, got {sorted(shapes)}")
+        per_step = np.stack([np.asarray(record.router_weights[i], dtype=np.float64) for i in range(n)])
+        return cls(np.round(stamps * _NS).astype(np.int64), late_phase_weights(per_step, late_steps),
+                   span_ns=(0, round(duration * _NS)))
+
     def progress(self) -> np.ndarray:
         """Task progress of every chunk in [0, 1]."""
-        span = self.stamps_ns[-1] - self.stamps_ns[0]
-        if span <= 0:
+        start, end = self.span_ns if self.span_ns is not None else (int(self.stamps_ns[0]), int(self.stamps_ns[-1]))
+        if end - start <= 0:
             return np.zeros(self.stamps_ns.size)
-        return (self.stamps_ns - self.stamps_ns[0]) / span
+        return (self.stamps_ns - start) / (end - start)
 
 
 @dataclass(frozen=True)
@@ -66,7 +145,8 @@ def router_trajectories(
     """Resample every episode's weights on a common progress grid and average across episodes.
 
     Interpolation is linear in progress and keeps each row summing to 1 (a convex combination of
-    rows that do). An episode with one chunk is constant.
+    rows that do). An episode with one chunk is constant; before its first / after its last
+    chunk's progress an episode holds its first / last weights.
     """
     if not episodes:
         raise ValueError("no episodes with router weights to plot")

@@ -25,6 +25,7 @@ import dataclasses
 import json
 import math
 import pathlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -129,6 +130,13 @@ class InputConfig:
     odom_max_yaw_rate_rad_s: float = 2.0
     odom_jump_margin_m: float = 0.02
     odom_jump_margin_rad: float = 0.05
+    #: Carry the joint states and odometry forward from their stamps to the cycle's time with the
+    #: controller's own commands sent since (`mof_core.control.latency`): the IK then closes its
+    #: loop on the present, not on a reading tens of ms old.
+    latency_compensation: bool = True
+    #: How long a command takes to reach the robot (s): commands sent this long before a
+    #: reading's stamp are not yet in it either. 0: the reading shows every earlier command.
+    command_latency_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("odom_max_speed_m_s", "odom_max_yaw_rate_rad_s", "odom_jump_margin_m", "odom_jump_margin_rad"):
@@ -141,6 +149,11 @@ class InputConfig:
         _positive("inputs.odom_history_s", self.odom_history_s)
         _non_negative("inputs.odom_lookup_tolerance_s", self.odom_lookup_tolerance_s)
         _non_negative("inputs.joint_limit_tolerance_rad", self.joint_limit_tolerance_rad)
+        if not isinstance(self.latency_compensation, bool):
+            raise ValueError(f"inputs.latency_compensation must be a bool, got {self.latency_compensation!r}")
+        _non_negative("inputs.command_latency_s", self.command_latency_s)
+        if self.command_latency_s > 1.0:
+            raise ValueError(f"inputs.command_latency_s must be <= 1 s, got {self.command_latency_s!r}")
 
 
 @dataclass(frozen=True)
@@ -404,6 +417,24 @@ class ControllerConfig:
             else:
                 nested[key] = _unlist(value)
         return cls.from_dict(nested)
+
+    def with_overrides(self, overrides: Sequence[str]) -> ControllerConfig:
+        """A copy with ``section.key=value`` overrides (values parsed as YAML), validated.
+
+        ``config.with_overrides(["ik.ee_gain=0.05"])``: the parameter names of the YAML files;
+        an unknown name is a ValueError (a typo must not be silently ignored).
+        """
+        import yaml
+
+        flat = self.to_flat()
+        for item in overrides:
+            key, sep, text = item.partition("=")
+            if not sep or not key:
+                raise ValueError(f"controller override {item!r} is not KEY=VALUE")
+            if key not in flat:
+                raise ValueError(f"controller override {item!r}: no parameter {key!r} (see config/controller.yaml)")
+            flat[key] = yaml.safe_load(text)
+        return ControllerConfig.from_flat(flat)
 
     @classmethod
     def from_yaml(cls, *paths: str | pathlib.Path, node_name: str = NODE_NAME) -> ControllerConfig:

@@ -35,6 +35,7 @@ you keep), so the loop allocates little.
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -49,6 +50,7 @@ from mof_core.control.config import ControllerConfig
 from mof_core.control.guard import WrenchGuard
 from mof_core.control.head import HeadPointer
 from mof_core.control.ik_qp import N_BASE, QP_JOINTS, IKResult, WholeBodyIK
+from mof_core.control.latency import CommandHistory
 from mof_core.control.lowpass import PoseLowPass, VectorLowPass
 from mof_core.control.odom_history import OdomHistory
 from mof_core.control.scheduler import VALUES, TargetQueue
@@ -157,6 +159,8 @@ class WholeBodyController:
         # Odometry jump: the reason (held until a chunk stamped at or after the jump arrives).
         self._odom_jump = ""
         self._odom_jump_stamp = -math.inf
+        #: Odometry readings that arrived older than the newest (see `set_odom`), newest last.
+        self._odom_early: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=64)
         self._last_chunk: ActionChunkData | None = None
         self._last_chunk_actions = np.zeros(0)
         #: Chunks ignored as exact duplicates of the last accepted one.
@@ -186,6 +190,18 @@ class WholeBodyController:
         self._cmd_actuated_idx_q = self._required_idx_q
         self.last_ik: IKResult | None = None
         self._wheel_matrix = self.ik.drive.wheel_matrix
+        inputs = config.inputs
+        #: The commands the readings do not show yet (None: readings used as they are).
+        self.history = (
+            CommandHistory(len(REQUIRED_JOINTS), dt, max(inputs.joint_state_timeout_s, inputs.odom_timeout_s),
+                           inputs.command_latency_s)
+            if inputs.latency_compensation
+            else None
+        )  # fmt: skip
+        # (v, ω) of the axle → the base origin's body velocity (v_x, v_y, ω): rows x, y, yaw of B.
+        self._base_twist_rows = np.asarray(self.ik.drive.twist_matrix)[[0, 1, 5]]
+        #: The joints at the cycle's time: measured, carried forward by the history.
+        self._joints_now = np.zeros(len(REQUIRED_JOINTS))
 
     # ------------------------------------------------------------------------------ inputs
     @property
@@ -254,7 +270,19 @@ class WholeBodyController:
             self._odom_fault = "odometry rotation is not a rotation matrix"
             return
         if stamp <= self._odom_stamp:
-            return
+            tolerance = self.config.scheduler.future_tolerance_s
+            if self._odom_stamp > self._last_now + tolerance >= stamp:
+                # The history is ahead of the clock and this reading is not: the newest ones were
+                # the old episode's, delivered after the rewind had been noticed. Start over from
+                # this one (kept, the present readings would all be dropped as out of order).
+                self.odom.clear()
+                self._odom_stamp = -math.inf
+            else:
+                # out of order, or the first readings of a new episode after the clock jumped
+                # back that came before the cycle noticing the jump: kept to be replayed
+                # (`reset_time`)
+                self._odom_early.append((float(stamp), pose.copy()))
+                return
         if len(self.odom):
             self._check_odom_jump(float(stamp), pose)
         self.odom.append(float(stamp), pose)
@@ -375,11 +403,13 @@ class WholeBodyController:
         )
 
     def _odometry_behind(self, stamp: float) -> bool:
-        """Whether odometry at ``stamp`` has not arrived yet (the newest reading is older than
-        the stamp by more than the lookup tolerance, but some odometry exists). Only for a stamp
-        not ahead of the controller's clock: one ahead of it is a clock offset (`_anchor_pose`)."""
+        """Whether odometry at ``stamp`` has not arrived yet: none at all (a policy that starts
+        planning before the controller's first odometry reading: refusing its chunk would hold
+        the robot for a whole replan period), or the newest reading older than the stamp by more
+        than the lookup tolerance. Only for a stamp not ahead of the controller's clock: one
+        ahead of it is a clock offset (`_anchor_pose`)."""
         if len(self.odom) == 0:
-            return False
+            return True
         return stamp - self.odom.latest_time > self.config.inputs.odom_lookup_tolerance_s
 
     def _queue_anchored(self, decoded: DecodedChunk, now: float) -> None:
@@ -497,12 +527,21 @@ class WholeBodyController:
         status.guard_wrench[:] = self.guard.wrench
         status.chunk_age = now - self.queue.newest_stamp if self._any_chunk else -1.0
 
-    def reset_time(self) -> None:
+    def reset_time(self, now: float | None = None) -> None:
         """Forget every time-stamped history (chunks, odometry, sensor stamps): the clock jumped
-        back (a simulator reset). The guard keeps its state: only /wbc/reset_guard releases it."""
+        back to ``now`` (a simulator reset). The guard keeps its state: only /wbc/reset_guard
+        releases it.
+
+        Odometry of the new episode that arrived before this cycle noticed the jump was refused
+        as out of order then; the readings stamped up to ``now`` are put into the new history,
+        so a chunk the policy planned on them right after the reset can be anchored (without
+        them it was refused, "no odometry at t=0.534: the history starts at 0.594", and the
+        robot held for a whole replan period at the start of every episode of `mof sim`)."""
         self.queue = TargetQueue(self.config.scheduler)
         self.odom.clear()
         self._odom_stamp = -math.inf
+        early = sorted(self._odom_early, key=lambda reading: reading[0])
+        self._odom_early.clear()
         self._joint_stamp = -math.inf
         self._wrench_stamp[:] = -math.inf
         self._chunk_fault = ""
@@ -513,12 +552,18 @@ class WholeBodyController:
         self._any_chunk = False
         self._gripper_known = False
         self._mode = IDLE
+        if self.history is not None:
+            self.history.clear()
+        if now is not None:
+            for stamp, pose in early:
+                if stamp <= now:
+                    self.set_odom(stamp, pose)
 
     def step(self, now: float) -> ControlOutput:
         """One control cycle at time ``now`` (s, the clock the stamps use)."""
         cfg = self.config
         if now < self._last_now:
-            self.reset_time()
+            self.reset_time(now)
             self._last_now = now
             return self._hold(now, IDLE, f"clock jumped back to {now:.3f} s: chunk and odometry histories cleared")
         self._last_now = now
@@ -544,7 +589,18 @@ class WholeBodyController:
         q = self.q
         q[:3] = self._odom_position
         q[3:7] = self._odom_quat
-        q[self._required_idx_q] = self._joint_positions
+        joints = self._joints_now
+        joints[:] = self._joint_positions
+        if self.history is not None:
+            joints += self.history.joint_motion(self._joint_stamp, now)
+            qx, qy, qz, qw = self._odom_quat
+            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+            dp, dyaw = self.history.base_motion(self._odom_stamp, now, yaw)
+            if dyaw != 0.0 or dp.any():
+                q[:2] += dp
+                turn = pin.Quaternion(math.cos(0.5 * dyaw), 0.0, 0.0, math.sin(0.5 * dyaw))  # w, x, y, z
+                q[3:7] = (turn * pin.Quaternion(self._odom_quat)).coeffs()  # a yaw about odom's z
+        q[self._required_idx_q] = joints
         # 3.-5. Targets.
         ik = self.ik
         ik.forward(q)
@@ -588,7 +644,9 @@ class WholeBodyController:
         np.matmul(self._wheel_matrix, result.velocity[:N_BASE], out=velocity[n_act:])
         dt = cfg.dt
         np.multiply(velocity[:n_act], dt, out=out.position[:n_act])
-        out.position[:n_act] += self._joint_positions
+        out.position[:n_act] += joints
+        if self.history is not None:
+            self.history.append(now, velocity[:n_act], self._base_twist_rows @ result.velocity[:N_BASE])
         out.position[n_act:] = self._wheel_positions + dt * velocity[n_act:]
         self._gripper[:] = self._grippers
         self._gripper_known = True

@@ -52,8 +52,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from mof_core.experiments.report import (
+    bar_panel,
+    format_mean_sem,
+    load_results,
+    mean_and_sem,
+    new_figure,
+    require_same_settings,
+    save_figure,
+)
 from mof_core.train.config import POSITION_SCALE_MODES
 
 DEFAULT_VARIANTS = ("dp_base", "dp_left", "mof_moe+canonical_left", "mof_ensemble+canonical_left",
@@ -192,12 +199,6 @@ def run_experiment(settings: Fig1Settings, out: str | Path, progress: bool = Tru
     return results
 
 
-def load_results(path: str | Path) -> dict[str, Any]:
-    """A run's results: its ``results.json``, given the file or the run's directory."""
-    path = Path(path)
-    return json.loads((path / "results.json" if path.is_dir() else path).read_text())
-
-
 def merge_results(paths: list[str | Path], settings: Fig1Settings) -> dict[str, Any]:
     """Combine the results.json of runs that split the variants between processes (same
     settings but ``variants``): the variants in order of appearance, acceptance recomputed."""
@@ -207,8 +208,7 @@ def merge_results(paths: list[str | Path], settings: Fig1Settings) -> dict[str, 
         own = {k: v for k, v in r["settings"].items() if k != "variants"}
         if merged["settings"] is None:
             merged["settings"] = own
-        elif own != merged["settings"]:
-            raise ValueError(f"{path}: settings differ from the first run's; results are not comparable")
+        require_same_settings(path, own, merged["settings"], (), "the first run's; results are not comparable")
         merged["variants"].update(r["variants"])
     merged["acceptance"] = acceptance(merged["variants"], settings)
     return merged
@@ -227,18 +227,16 @@ def aggregate_seeds(paths: list[str | Path], settings: Fig1Settings) -> dict[str
         raise ValueError(f"two runs have the same seed ({seeds}); aggregate distinct seeds")
     base = {k: v for k, v in runs[0]["settings"].items() if k not in ("seed", "variants")}
     for path, r in zip(paths, runs, strict=True):
-        if {k: v for k, v in r["settings"].items() if k not in ("seed", "variants")} != base:
-            raise ValueError(f"{path}: settings differ from the first run's in more than the seed")
+        require_same_settings(path, r["settings"], base, ("seed", "variants"), "the first run's in more than the seed")
     names = [v for v in runs[0]["variants"] if all(v in r["variants"] for r in runs)]
     variants: dict[str, Any] = {}
     for name in names:
         entry: dict[str, Any] = {"per_seed": {}}
         for key, sem_key in (("position_error_m", "position_error_sem"), ("rotation_error_rad", "rotation_error_sem"),
                              ("train_s", None)):
-            values = np.array([r["variants"][name][key] for r in runs], dtype=np.float64)
-            entry[key] = float(values.mean())
+            entry[key], sem = mean_and_sem([float(r["variants"][name][key]) for r in runs])
             if sem_key is not None:
-                entry[sem_key] = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0
+                entry[sem_key] = sem
         for seed, r in zip(seeds, runs, strict=True):
             entry["per_seed"][str(seed)] = {k: r["variants"][name][k] for k in ("position_error_m", "rotation_error_rad")}
         variants[name] = entry
@@ -272,45 +270,18 @@ def acceptance(variants: dict[str, dict[str, Any]], settings: Fig1Settings) -> d
     return checks
 
 
-def _colour(variant: str) -> str:
-    """Bars by kind: diagnostics (@…) light grey, projection ablations red, MoF blues, DP greys/green."""
-    if "@" in variant:
-        return "#ccc"
-    if "ortho_proj" in variant:
-        return "#c44"
-    if variant.startswith("mof_moe"):
-        return "#37c"
-    if variant.startswith("mof_"):
-        return "#59e"
-    return "#3a7" if variant == "dp_left" else "#888"
-
-
 def bar_chart(results: dict[str, Any], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = list(results["variants"])
-    pos = [results["variants"][n]["position_error_m"] for n in names]
-    rot = [results["variants"][n]["rotation_error_rad"] for n in names]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    # standard errors over seeds, where the results aggregate several (`aggregate_seeds`)
-    pos_err = [results["variants"][n].get("position_error_sem", 0.0) for n in names]
-    rot_err = [results["variants"][n].get("rotation_error_sem", 0.0) for n in names]
-    for ax, values, err, label in ((axes[0], pos, pos_err, "position error (m)"),
-                                   (axes[1], rot, rot_err, "rotation error (rad)")):
-        ax.bar(range(len(names)), values, yerr=err if any(err) else None, capsize=3, color=[_colour(n) for n in names])
-        ax.set_yscale("log")  # dp_base is tens of times the others
-        ax.set_xticks(range(len(names)))
-        ax.set_xticklabels(names, rotation=25, ha="right", fontsize=8)
-        ax.set_ylabel(label)
+    fig, axes = new_figure(2, 5.5)
+    for ax, key, sem_key, label in ((axes[0], "position_error_m", "position_error_sem", "position error (m)"),
+                                    (axes[1], "rotation_error_rad", "rotation_error_sem", "rotation error (rad)")):
+        values = [results["variants"][n][key] for n in names]
+        # standard errors over seeds, where the results aggregate several (`aggregate_seeds`)
+        errors = [results["variants"][n].get(sem_key, 0.0) for n in names]
+        bar_panel(ax, names, values, errors, label, highlight=("dp_left",), log=True)  # dp_base is tens of times the others
     s = results["settings"]
     seeds = f"seeds {s['seeds']}" if "seeds" in s else f"seed {s['seed']}"
-    fig.suptitle(f"Fig. 1 synthetic task: {s['preset']} models, {s['steps']} steps, {seeds}, held-out episodes")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, f"Fig. 1 synthetic task: {s['preset']} models, {s['steps']} steps, {seeds}, held-out episodes")
 
 
 def format_table(results: dict[str, Any]) -> str:
@@ -318,9 +289,9 @@ def format_table(results: dict[str, Any]) -> str:
     lines = [f"{'variant':>{w}} | {'position (m)':>17} | {'rotation (rad)':>17} | {'train s':>7}"]
     lines.append("-" * len(lines[0]))
     for name, r in results["variants"].items():
-        pos, rot = f"{r['position_error_m']:.4f}", f"{r['rotation_error_rad']:.4f}"
-        if "position_error_sem" in r:  # aggregated over seeds: mean ± standard error
-            pos, rot = f"{pos} ± {r['position_error_sem']:.4f}", f"{rot} ± {r['rotation_error_sem']:.4f}"
+        # aggregated over seeds: mean ± standard error
+        pos = format_mean_sem(r["position_error_m"], r.get("position_error_sem"))
+        rot = format_mean_sem(r["rotation_error_rad"], r.get("rotation_error_sem"))
         lines.append(f"{name:>{w}} | {pos:>17} | {rot:>17} | {r['train_s']:7.0f}")
     lines.append("acceptance: " + ", ".join(f"{k}={v}" for k, v in results["acceptance"].items()))
     return "\n".join(lines)

@@ -13,7 +13,27 @@ One `PolicyConfig` describes every policy of the paper's comparison (Sec. 4, App
 
 Ablations: ``canonical`` (which frame holds the scheduler state), leaving an expert out
 (shorter ``experts``), ``lambda_aux = 0`` (no auxiliary loss), ``ortho_projection`` (project
-noisy rotation columns onto SO(3) before a frame change). `with_variant` builds them by name.
+noisy rotation columns onto SO(3) around a frame change, `ORTHO_PROJECTIONS`). `with_variant`
+builds them by name.
+
+``ortho_projection`` (Table 3 "w/ Ortho Proj"; what each expert whose frame differs from the
+canonical one gets, `mof_core.policy.mof`):
+
+| value            | noisy state before ᵐ𝒯_c      | expert's noise prediction before ᶜ𝐓_m |
+| ---              | ---                          | ---                                    |
+| ``none``         | as it is (MoF)               | as it is (MoF)                         |
+| ``gram_schmidt`` | Gram-Schmidt of (c¹, c²)     | Gram-Schmidt of (c¹, c²)               |
+| ``svd_state``    | SVD projection of (c¹, c²)   | as it is                               |
+
+``gram_schmidt`` is the ablation as the paper's authors implemented it and what the
+``ortho_proj`` variant selects; ``svd_state`` is this project's earlier, milder version (the
+state only, Frobenius-nearest pair). A boolean, as configs and checkpoints written before the
+field became a string store it, reads as what it meant then: False → ``none``, True →
+``svd_state``.
+
+``aux_reduction`` combines the per-expert auxiliary losses: ``sum`` (App. B.3's formula, the
+default, what this project's experiments use) or ``mean`` (the authors' code: the sum divided by
+the number of experts, so at the same λ_aux their auxiliary term weighs 1/E of the paper's).
 
 Presets (`preset`): ``small`` (low-dimensional, trains in minutes on 2 CPU cores), ``paper``
 (App. C.3: 3 cameras at 84×84 cropped to 76, ResNet-18 GN + spatial softmax per camera, U-Net
@@ -42,6 +62,13 @@ METHODS = ("mof", "dp", "moe_dp")
 WEIGHTINGS = ("router", "uniform", "single")
 DENOISERS = ("unet", "dit")
 LAYOUTS = ("bimanual", "bimanual_hand", "real")
+#: what the "w/ Ortho Proj" ablation projects (module docstring): nothing, state and expert
+#: noise by Gram-Schmidt (the authors' code), or the state by SVD (this project's first version).
+ORTHO_PROJECTIONS = ("none", "gram_schmidt", "svd_state")
+#: a boolean ``ortho_projection`` of a config written before the field became a string.
+LEGACY_ORTHO_PROJECTION = {False: "none", True: "svd_state"}
+#: how the per-expert auxiliary losses are combined: Σ_m (the paper) or (1/E) Σ_m (authors' code).
+AUX_REDUCTIONS = ("sum", "mean")
 #: low-dimensional observation keys a policy may use (docs/interfaces.md).
 LOWDIM_KEYS = ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos")
 
@@ -162,7 +189,10 @@ class PolicyConfig:
     canonical: str = "base_rel"
     weighting: str = "router"
     lambda_aux: float = 1.0
-    ortho_projection: bool = False
+    #: "sum" (the paper's L_aux) or "mean" (the authors' code); see the module docstring.
+    aux_reduction: str = "sum"
+    #: "none", "gram_schmidt" (the authors' ablation) or "svd_state"; see the module docstring.
+    ortho_projection: str = "none"
     layout: str = "bimanual"
     horizon: int = 16
     n_obs_steps: int = 2
@@ -232,6 +262,13 @@ class PolicyConfig:
         if not (isinstance(self.lambda_aux, int | float) and self.lambda_aux >= 0):
             raise ValueError(f"lambda_aux must be a number ≥ 0, got {self.lambda_aux!r}")
         self.lambda_aux = float(self.lambda_aux)
+        if self.aux_reduction not in AUX_REDUCTIONS:
+            raise ValueError(f"aux_reduction must be one of {AUX_REDUCTIONS}, got {self.aux_reduction!r}")
+        if isinstance(self.ortho_projection, bool):
+            self.ortho_projection = LEGACY_ORTHO_PROJECTION[self.ortho_projection]
+        if self.ortho_projection not in ORTHO_PROJECTIONS:
+            raise ValueError(f"ortho_projection must be one of {ORTHO_PROJECTIONS} (or a boolean of an older config: "
+                             f"False → none, True → svd_state), got {self.ortho_projection!r}")
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
         _positive_int("horizon", self.horizon)
@@ -411,7 +448,8 @@ def with_variant(config: PolicyConfig, variant: str) -> PolicyConfig:
     dp_<frame>: single-frame DP in that frame. moe_dp: MoE in the conditioning pathway, one action
     frame (the canonical one). same_frame_ensemble: as many denoisers as `config` has experts, all
     in the canonical frame, uniform weights. canonical_<frame>, without_<frame>, no_aux,
-    ortho_proj: the ablations of Table 3 (App. E).
+    ortho_proj: the ablations of Table 3 (App. E); ortho_proj is the authors' version
+    (``ortho_projection="gram_schmidt"``, module docstring).
     """
     name = f"{config.name}+{variant}"
     if variant == "mof_moe":
@@ -430,7 +468,7 @@ def with_variant(config: PolicyConfig, variant: str) -> PolicyConfig:
     if variant == "no_aux":
         return config.replace(name=name, lambda_aux=0.0)
     if variant == "ortho_proj":
-        return config.replace(name=name, ortho_projection=True)
+        return config.replace(name=name, ortho_projection="gram_schmidt")
     if variant.startswith("canonical_"):
         return config.replace(name=name, canonical=variant[len("canonical_"):])
     if variant.startswith("without_"):

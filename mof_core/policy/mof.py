@@ -17,9 +17,20 @@ Loss (eq. 2 and App. B.3), with x̃_c = normalized canonical clean chunk, ε_c ~
     L_mix = ‖ε_c − ε̂_c‖² (mean),   L_aux = Σ_m ‖ᵐ𝐓_c ε_c − ε_m(ᵐ𝒯_c x_k, o_m; k)‖² (mean each),
     L = L_mix + λ_aux L_aux.
 
-Ablation ``ortho_projection``: before the frame change, the rotation columns of the noisy state
-are projected onto SO(3) for every expert whose frame differs from the canonical one (the
-canonical expert needs no frame change and sees the state as it is).
+``aux_reduction="mean"`` replaces Σ_m by (1/E) Σ_m (the authors' code; the paper's formula is
+the sum, the default).
+
+Ablation ``ortho_projection`` (`mof_core.policy.config`), for every expert whose frame differs
+from the canonical one; the canonical expert needs no frame change and is never projected, so a
+router can escape the ablation by weighing it alone (App. E). With P = Gram-Schmidt of every
+arm's (c¹, c²) (`mof_core.frames.project_rotation_columns`, columns, positions and grippers kept):
+
+    gram_schmidt (the authors'):  x̃_m = ᵐ𝒯_c(P(x̃_c)),   ε̂_c = Σ_m w_m ᶜ𝐓_m(P(ε_m))
+    svd_state:                    x̃_m = ᵐ𝒯_c(P_svd(x̃_c)), noise predictions as they are
+
+The auxiliary loss compares ε_m in its own frame (no frame change, so unprojected). Under
+``gram_schmidt`` even a perfect expert's prediction ᵐ𝐓_c ε_c no longer maps back to ε_c: its
+rotation columns come back as an orthonormal pair.
 
 Experts run either stacked (`mof_core.models.batched`: one computation for all experts of a
 step, FiLM / adaLN modulations for all steps of a chunk at once) or as the reference loop; both
@@ -62,7 +73,8 @@ EXECUTIONS = ("batched", "loop")
 class DenoisingTerms:
     """What one training-style noising gives (`MoFPolicy.denoising_terms`), normalized units:
     eps (B, H, D) the canonical noise, k (B,) the steps, expert_noise (E, B, H, D) every expert's
-    prediction in its frame, expert_noise_canonical the same mapped to the canonical frame,
+    prediction in its frame, expert_noise_canonical the same mapped to the canonical frame
+    (`MoFPolicy.expert_noises_to_canonical`),
     weights (B, E), fused (B, H, D) = Σ_e w_e expert_noise_canonical[e]; `expert_targets()`
     (E, B, H, D) the canonical noise in every expert's frame (the auxiliary targets: computed
     only when asked, so a loss without the auxiliary term does not pay for them)."""
@@ -185,14 +197,29 @@ class MoFPolicy(nn.Module):
             return self.router(router_cond, k)
         return uniform_weights(b, len(self.frames), like)
 
+    def _moved_experts(self, like: torch.Tensor) -> torch.Tensor:
+        """(E, 1, 1, 1) bool: the experts whose frame differs from the canonical one."""
+        moved = torch.tensor([f != self.canonical for f in self.frames])[:, None, None, None]
+        return moved.to(like.device, non_blocking=True)
+
     def _expert_inputs(self, x: torch.Tensor, plan: ExpertFramePlan) -> torch.Tensor:
         """x̃_c (B, H, D) → every expert's normalized input (E, B, H, D)."""
         x_m = plan.states_to_experts(x)
-        if self.config.ortho_projection:
-            projected = plan.states_to_experts(project_rotation_columns(x, self.layout))
-            moved = torch.tensor([f != self.canonical for f in self.frames])[:, None, None, None]
-            x_m = torch.where(moved.to(x.device, non_blocking=True), projected, x_m)
+        mode = self.config.ortho_projection
+        if mode != "none":
+            method = "gram_schmidt" if mode == "gram_schmidt" else "svd"
+            projected = plan.states_to_experts(project_rotation_columns(x, self.layout, method))
+            x_m = torch.where(self._moved_experts(x), projected, x_m)
         return x_m
+
+    def expert_noises_to_canonical(self, eps_m: torch.Tensor, plan: ExpertFramePlan) -> torch.Tensor:
+        """ε_m (E, B, H, D) in every expert's normalized frame → ᶜ𝐓_m ε_m in the canonical one;
+        under ``ortho_projection="gram_schmidt"`` the moved experts' predictions are
+        Gram-Schmidt-projected first (module docstring)."""
+        if self.config.ortho_projection == "gram_schmidt":
+            projected = project_rotation_columns(eps_m, self.layout, "gram_schmidt")
+            eps_m = torch.where(self._moved_experts(eps_m), projected, eps_m)
+        return plan.noises_to_canonical(eps_m)
 
     def _executor(self) -> StackedUnet1D | StackedDiT:
         if self._stacked is None or self._stacked.experts != list(self.denoisers):
@@ -265,7 +292,7 @@ class MoFPolicy(nn.Module):
         x0 = self._normalizer.normalize(transform_state(action, T_canonical, self.layout, validate=False), self.canonical, validate=False)  # type: ignore[union-attr]
         x_k, eps, k = sample_training_noise(self.scheduler, x0, generator)
         eps_m = self.expert_predictions(self._expert_inputs(x_k, plan), k, cond, execution)
-        eps_c = plan.noises_to_canonical(eps_m)
+        eps_c = self.expert_noises_to_canonical(eps_m, plan)
         w = self._weights(router_cond, k, x0)
         fused = torch.einsum("be,ebhd->bhd", w, eps_c)
         return DenoisingTerms(eps=eps, k=k, expert_noise=eps_m, expert_noise_canonical=eps_c, weights=w, fused=fused,
@@ -282,7 +309,8 @@ class MoFPolicy(nn.Module):
         t = self.denoising_terms(batch, generator, execution)
         loss_mix = F.mse_loss(t.fused, t.eps)
         if self.config.lambda_aux > 0:
-            loss_aux = ((t.expert_noise - t.expert_targets()) ** 2).mean(dim=(1, 2, 3)).sum()
+            per_expert = ((t.expert_noise - t.expert_targets()) ** 2).mean(dim=(1, 2, 3))
+            loss_aux = per_expert.sum() if self.config.aux_reduction == "sum" else per_expert.mean()
         else:
             loss_aux = torch.zeros((), device=t.eps.device)
         return {"loss": loss_mix + self.config.lambda_aux * loss_aux, "loss_mix": loss_mix, "loss_aux": loss_aux}
@@ -326,7 +354,7 @@ class MoFPolicy(nn.Module):
                 eps_m = ex.forward(x_m, film[:, i])
             else:
                 eps_m = self.expert_predictions(x_m, k, cond, execution)
-            eps_c = plan.noises_to_canonical(eps_m)
+            eps_c = self.expert_noises_to_canonical(eps_m, plan)
             w = self._weights(router_cond, k, like)
             return torch.einsum("be,ebhd->bhd", w, eps_c), w
 

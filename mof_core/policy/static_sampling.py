@@ -107,7 +107,7 @@ def sample_static(
         k = table.timesteps[i]
         eps_m = ex.forward(policy._expert_inputs(x, plan), film[:, i])
         w = policy._weights(router_cond, k, like)
-        eps = torch.einsum("be,ebhd->bhd", w, plan.noises_to_canonical(eps_m))
+        eps = torch.einsum("be,ebhd->bhd", w, policy.expert_noises_to_canonical(eps_m, plan))
         x = ddim_step(x, eps, table, i)
         weights.append(w)
     return x, torch.stack(weights, dim=1)

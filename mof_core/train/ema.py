@@ -58,13 +58,37 @@ class EMA:
         """One EMA step after one optimizer step (see the module docstring)."""
         d = self.decay()
         self.step += 1
+        averaged, copied = self._pairs(model)
+        if averaged[0]:
+            # one fused kernel per list instead of two per tensor: shadow ← d·shadow + (1 − d)·value
+            torch._foreach_lerp_(averaged[0], averaged[1], 1.0 - d)
+        for shadow, value in copied:
+            shadow.copy_(value)
+
+    def _pairs(
+        self, model: nn.Module
+    ) -> tuple[tuple[list[torch.Tensor], list[torch.Tensor]], list[tuple[torch.Tensor, torch.Tensor]]]:
+        """(shadows, live tensors) of the averaged entries and (shadow, live) of the copied ones.
+
+        Built once per model: ``state_dict()`` values share storage with the parameters and
+        buffers, which the optimizer updates in place, so the references stay current (building
+        the state dict every step cost ~10 ms of a 0.2 s CPU step)."""
+        cache = getattr(self, "_cache", None)
+        if cache is not None and cache[0] is model:
+            return cache[1], cache[2]
         trainable = {name for name, p in model.named_parameters() if p.requires_grad}
-        for name, value in model.state_dict().items():
+        shadows: list[torch.Tensor] = []
+        values: list[torch.Tensor] = []
+        copied: list[tuple[torch.Tensor, torch.Tensor]] = []
+        for name, value in model.state_dict(keep_vars=False).items():
             shadow = self.shadow[name]
             if name in trainable and value.is_floating_point():
-                shadow.mul_(d).add_(value.detach(), alpha=1.0 - d)
+                shadows.append(shadow)
+                values.append(value)
             else:
-                shadow.copy_(value)
+                copied.append((shadow, value))
+        self._cache = (model, (shadows, values), copied)
+        return (shadows, values), copied
 
     def copy_to(self, model: nn.Module) -> None:
         """Load the shadow weights into ``model``."""

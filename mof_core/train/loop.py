@@ -153,7 +153,9 @@ def train(
     policy.to(device)
     policy.train()
     params = [p for p in policy.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    # foreach: one kernel per parameter list, not per tensor (torch picks it on CUDA only; on a CPU
+    # the per-tensor loop over the four experts' ~400 tensors cost ~15 % of a step)
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
     schedule = CosineWarmupSchedule(optimizer, cfg.warmup_steps, cfg.steps)
     ema = EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max_decay) if cfg.use_ema else None
     stream = BatchStream(len(sampler), cfg.batch_size, cfg.seed, ctx.rank, ctx.world_size)

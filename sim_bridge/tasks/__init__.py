@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from sim_bridge.tasks.base import EVAL_SEEDS, TRAIN_SEEDS, Task, is_eval_seed
+from sim_bridge.tasks.controller import controller_overrides
 from sim_bridge.tasks.lift_tray import LiftTray
 from sim_bridge.tasks.pouring import Pouring
 from sim_bridge.tasks.serving import Serving
@@ -19,4 +20,4 @@ def make_task(task: str | Task) -> Task:
     return TASKS[task]()
 
 
-__all__ = ["EVAL_SEEDS", "TASKS", "TRAIN_SEEDS", "Task", "is_eval_seed", "make_task"]
+__all__ = ["EVAL_SEEDS", "TASKS", "TRAIN_SEEDS", "Task", "controller_overrides", "is_eval_seed", "make_task"]

@@ -24,7 +24,7 @@ from mof_core.control.config import (
 FOLLOW_HOME = {"ik.torso_nominal", "ik.arm_nominal"}
 #: config/controller_sim.yaml differs from the paper's defaults here, and only here (the reason
 #: is in that file and in docs/controller.md).
-SIM_OVERRIDES = {"admittance.enabled": False}
+SIM_OVERRIDES = {"admittance.enabled": False, "inputs.command_latency_s": 0.02}
 
 
 def test_defaults_are_the_papers_values() -> None:
@@ -67,8 +67,10 @@ def test_sim_yaml_overrides_only_what_it_names() -> None:
     flat = {f"{k}.{kk}": vv for k, v in params.items() for kk, vv in v.items()}
     assert flat == SIM_OVERRIDES
     sim = ControllerConfig.from_yaml(DEFAULT_YAML, SIM_YAML)
-    assert sim.admittance.enabled is False
-    assert dataclasses.replace(sim, admittance=ControllerConfig().admittance) == ControllerConfig()
+    assert sim.admittance.enabled is False and sim.inputs.command_latency_s == 0.02
+    default = ControllerConfig()
+    assert dataclasses.replace(sim, admittance=default.admittance, inputs=default.inputs) == default
+    assert dataclasses.replace(sim.inputs, command_latency_s=0.0) == default.inputs
 
 
 def test_round_trips() -> None:
@@ -109,3 +111,18 @@ def test_unknown_keys_are_refused() -> None:
         ControllerConfig.from_flat({"ik.typo_weight": 1.0})
     with pytest.raises(ValueError, match="bogus"):
         ControllerConfig.from_dict({"bogus": 1})
+
+
+def test_overrides_change_what_they_name_and_refuse_typos() -> None:
+    base = ControllerConfig()
+    changed = base.with_overrides(["ik.ee_gain=0.05", "inputs.latency_compensation=false", "guard.force_limit_n=90"])
+    assert changed.ik.ee_gain == 0.05 and changed.inputs.latency_compensation is False
+    assert changed.guard.force_limit_n == 90.0
+    flat, before = changed.to_flat(), base.to_flat()
+    assert {k for k in flat if flat[k] != before[k]} == {"ik.ee_gain", "inputs.latency_compensation", "guard.force_limit_n"}
+    with pytest.raises(ValueError, match=r"ik\.ee_gian"):
+        base.with_overrides(["ik.ee_gian=0.05"])
+    with pytest.raises(ValueError, match=r"KEY=VALUE"):
+        base.with_overrides(["ik.ee_gain"])
+    with pytest.raises(ValueError, match="ee_gain"):  # validated like any config
+        base.with_overrides(["ik.ee_gain=-1"])

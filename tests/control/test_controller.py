@@ -125,6 +125,23 @@ def test_a_chunk_ahead_of_late_odometry_waits_for_it_and_is_anchored_at_its_stam
     np.testing.assert_allclose(controller.queue.positions[0, 0], (pose_at(stamp) @ target)[:3, 3], atol=1e-6)
 
 
+def test_a_chunk_sent_before_the_first_odometry_waits_for_it() -> None:
+    """The policy plans from its own (fresher) odometry before the controller's first reading
+    has arrived: the first chunk waits and is anchored at its stamp, not refused (a refusal held
+    the robot for a replan period, and the next chunk then jumped to where the plan had got)."""
+    controller, _ = make(ControllerConfig(inputs=dataclasses.replace(ControllerConfig().inputs, require_wrench=False)))
+    left, right = ee_poses(pinocchio_model(), home_positions())
+    base = planar_pose(0.4, -0.2, 0.3)
+    assert controller.submit_chunk(chunk_from_poses(0.0, lambda i: (left, right)), 0.0) == ""
+    assert controller.step(0.0).status.mode == HOLDING  # no joint states or odometry yet
+    for t in (0.0, 0.01, 0.02):
+        controller.set_odom(t, base)
+    controller.set_joint_state(0.02, STATE_JOINTS, home_positions())
+    out = controller.step(0.02)
+    assert out.status.mode == TRACKING, out.status.reason
+    np.testing.assert_allclose(controller.queue.positions[0, 0], (base @ left)[:3, 3], atol=1e-9)
+
+
 def test_a_chunk_whose_odometry_never_comes_is_refused_after_the_chunk_timeout() -> None:
     # A long odometry timeout, so that the refusal is what the status reports (a stale stream
     # holds first otherwise).
@@ -378,6 +395,36 @@ def test_a_clock_jump_back_clears_the_histories_and_tracking_resumes() -> None:
     controller.reset_guard()
     start_tracking(controller, robot, t=1.01)
     assert controller.output.command_valid
+
+
+def test_odometry_of_the_new_episode_that_came_before_the_jump_anchors_its_first_chunk() -> None:
+    """`mof sim` resets the simulator; its new odometry (t = 0.50 … 0.55) reaches the controller
+    before the cycle that notices the clock going back (at 0.56). Those readings were refused as
+    out of order, the history restarted at 0.56, and the policy's first chunk, planned on the
+    reading of 0.52, was refused ("no odometry at t=0.52"): a replan period of holding, then a
+    jump. They are kept and replayed into the new history."""
+    controller, robot = make()
+    t = start_tracking(controller, robot, t=20.0)
+    robot.run(t, 5, DT)
+    robot.base = planar_pose(0.3, -0.1, 0.2)  # the new episode's base pose
+    for stamp in np.round(np.arange(0.50, 0.555, 0.01), 2):
+        controller.set_odom(float(stamp), robot.base)
+    robot.feed(0.56)
+    assert controller.step(0.56).status.mode == IDLE  # the jump is noticed here
+    assert controller.odom.latest_time == pytest.approx(0.56)
+    left, right = ee_poses(pinocchio_model(), home_positions())
+    assert controller.submit_chunk(chunk_from_poses(0.52, lambda i: (left, right)), 0.56) == ""
+    robot.feed(0.57)
+    out = controller.step(0.57)
+    assert out.status.mode == TRACKING, out.status.reason
+    np.testing.assert_allclose(controller.queue.positions[0, 0], (robot.base @ left)[:3, 3], atol=1e-9)
+    # a reading of the old episode delivered late (after the rewind was noticed) is superseded by
+    # the next reading on the clock, instead of holding the robot "18 s in the future" for good
+    controller.set_odom(19.0, robot.base)
+    robot.feed(0.58)
+    out = controller.step(0.58)
+    assert out.status.mode == TRACKING, out.status.reason
+    assert controller.odom.latest_time == pytest.approx(0.58)
 
 
 def test_wrench_filter_slows_the_admittance_but_keeps_its_offset() -> None:

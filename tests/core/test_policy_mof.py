@@ -10,7 +10,6 @@ from mof_core.action_space import ActionLayout
 from mof_core.frames import transform_state
 from mof_core.policy import PolicyConfig, PolicyOutput, build_policy, preset
 from mof_core.policy.config import PRESETS, VARIANTS, with_variant
-from mof_core.rotation import col6_to_matrix
 from tests.core.policy_helpers import fit_normalizer, make_batch, obs_of, random_poses
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -71,7 +70,7 @@ def test_api_shapes_modes_and_loss_decomposition() -> None:
     assert torch.equal(out.actions, again.actions) and bool(torch.isfinite(out.actions).all())
 
 
-@pytest.mark.parametrize("variant", [None, "ortho_proj", "canonical_left"])
+@pytest.mark.parametrize("variant", [None, "canonical_left"])  # ortho projections: test_ortho_projection.py
 def test_experts_that_predict_the_noise_in_their_frame_have_zero_loss(variant: str | None, monkeypatch) -> None:
     """Oracle experts: each predicts the training noise ε expressed in its own frame. Taken back to
     the canonical frame and fused with any weights on the simplex, that is ε again, so L_mix = 0
@@ -106,6 +105,28 @@ def test_experts_that_predict_the_noise_in_their_frame_have_zero_loss(variant: s
         perfect = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
     assert float(real["loss_mix"]) > 0.05
     assert float(perfect["loss_mix"]) < 1e-9 and float(perfect["loss_aux"]) < 1e-9
+
+
+def test_mean_aux_reduction_is_the_sum_over_the_number_of_experts() -> None:
+    """aux_reduction "mean" (the authors' code) divides the paper's Σ_m by E on the same batch,
+    noise and weights; L_mix does not move and the total is L_mix + λ·L_aux of each reduction."""
+    cfg = preset("tiny", lambda_aux=2.0)
+    total = ready(cfg)
+    mean = ready(cfg.replace(aux_reduction="mean"))
+    mean.load_state_dict(total.state_dict())
+    batch = make_batch(cfg, 5, seed=6)
+    with torch.no_grad():
+        s = total.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+        m = mean.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    n = len(cfg.experts)
+    assert n == 4 and float(s["loss_aux"]) > 0.1
+    assert torch.allclose(m["loss_aux"], s["loss_aux"] / n, rtol=1e-6)
+    assert torch.equal(m["loss_mix"], s["loss_mix"])
+    for losses in (s, m):
+        assert torch.allclose(losses["loss"], losses["loss_mix"] + 2.0 * losses["loss_aux"], rtol=1e-6)
+    assert cfg.aux_reduction == "sum"  # the paper's formula is the default
+    with pytest.raises(ValueError, match="aux_reduction must be one of"):
+        cfg.replace(aux_reduction="average")
 
 
 def test_no_aux_and_float64_observations() -> None:
@@ -174,33 +195,6 @@ def test_ee_attached_experts_are_equivariant_to_moving_the_whole_scene() -> None
     a = base_policy.predict_action(obs, generator=torch.Generator().manual_seed(5)).actions
     b = base_policy.predict_action(moved, generator=torch.Generator().manual_seed(5)).actions
     assert (b - transform_state(a, G.expand(2, 2, 4, 4), base_policy.layout)).abs().max() > 1e-2
-
-
-def test_ortho_projection_feeds_orthonormal_columns_to_moved_experts_only() -> None:
-    cfg = preset("tiny", "ortho_proj").replace(batched_experts=False)
-    policy = perturb_(ready(cfg))
-    seen: dict[int, list[torch.Tensor]] = {0: [], 1: [], 2: [], 3: []}
-    hooks = [d.register_forward_pre_hook(lambda m, args, i=i: seen[i].append(args[0].detach().clone()))
-             for i, d in enumerate(policy.denoisers)]
-    try:
-        policy.predict_action(obs_of(make_batch(cfg, 1)))
-    finally:
-        for h in hooks:
-            h.remove()
-    layout = policy.layout
-
-    def orth_error(x: torch.Tensor) -> float:
-        errs = []
-        for arm in layout.arms:
-            c = torch.cat([x[..., arm.rot_col1], x[..., arm.rot_col2]], dim=-1)
-            R = col6_to_matrix(c)
-            errs.append(float((torch.cat([R[..., 0], R[..., 1]], dim=-1) - c).abs().max()))
-        return max(errs)
-
-    # experts 1..3 (left, right, rel_traj) get projected states at every step; expert 0 is the
-    # canonical base_rel one and sees the raw noisy state, which is far from orthonormal early on
-    assert all(orth_error(x) < 1e-4 for i in (1, 2, 3) for x in seen[i])
-    assert orth_error(seen[0][0]) > 0.1
 
 
 def test_visual_features_are_shared_and_proprioception_is_per_expert() -> None:

@@ -126,7 +126,7 @@ def test_train_config_validation_and_overrides() -> None:
     assert TrainConfig.from_dict(TrainConfig(lr=2e-4).to_dict()) == TrainConfig(lr=2e-4)
     lowdim = load_run_config("lowdim:mof_ensemble+ortho_proj")
     assert lowdim.policy["unet"]["down_dims"] == [64, 128] and "base_pose" not in lowdim.policy["lowdim_keys"]
-    assert lowdim.policy["weighting"] == "uniform" and lowdim.policy["ortho_projection"] is True
+    assert lowdim.policy["weighting"] == "uniform" and lowdim.policy["ortho_projection"] == "gram_schmidt"
 
 
 def test_store_that_does_not_fit_is_refused(store: EpisodeStore) -> None:

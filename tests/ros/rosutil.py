@@ -7,6 +7,7 @@ stopped by its own PID, SIGINT first, then SIGKILL, also when the test fails.
 from __future__ import annotations
 
 import subprocess
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -46,25 +47,61 @@ def read_logs(log_dir: Path) -> str:
     return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')}" for p in sorted(log_dir.glob("*.log")))
 
 
+class RosProbe:
+    """The test's own rclpy node on ``domain_id``: a private Context (so tests never share the
+    global one), the node, and a single-threaded executor that has it. ``sim_time``: the node's
+    clock is /clock; ``args``: its command line (``--ros-args ...``). Spin it from the test
+    (``probe.executor.spin_once``) or in a background thread (`spin_in_background`); `close`
+    (or leaving the ``with`` block) stops the thread, destroys the node and shuts the context down.
+    """
+
+    def __init__(self, domain_id: int, name: str, *, sim_time: bool = False, args: Sequence[str] | None = None) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.parameter import Parameter
+
+        self.context = Context()
+        rclpy.init(args=list(args) if args is not None else None, context=self.context, domain_id=domain_id)
+        try:
+            overrides = [Parameter("use_sim_time", Parameter.Type.BOOL, True)] if sim_time else None
+            self.node = rclpy.create_node(name, context=self.context, parameter_overrides=overrides)
+            self.executor = SingleThreadedExecutor(context=self.context)
+            self.executor.add_node(self.node)
+        except BaseException:
+            self.context.try_shutdown()
+            raise
+        self._thread: threading.Thread | None = None
+
+    def spin_in_background(self) -> None:
+        """Run the executor in a daemon thread until `close` (callbacks then run on that thread)."""
+        assert self._thread is None, "already spinning"
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+    def __enter__(self) -> RosProbe:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def wait_for_nodes(domain_id: int, names: Sequence[str], timeout: float = 30.0) -> set[str]:
     """Wait until every node name in `names` is visible in the ROS graph of `domain_id`."""
-    import rclpy
-    from rclpy.context import Context
-
-    context = Context()
-    rclpy.init(context=context, domain_id=domain_id)
-    try:
-        node = rclpy.create_node("mof_test_graph_probe", context=context)
+    with RosProbe(domain_id, "mof_test_graph_probe") as probe:
         deadline = time.monotonic() + timeout
         seen: set[str] = set()
         while time.monotonic() < deadline:
-            seen = set(node.get_node_names())
+            seen = set(probe.node.get_node_names())
             if set(names) <= seen:
                 return seen
             time.sleep(0.2)
         raise TimeoutError(f"nodes {sorted(set(names) - seen)} did not appear within {timeout} s (seen: {sorted(seen)})")
-    finally:
-        context.try_shutdown()
 
 
 def env_with(env: dict[str, str], **extra: str) -> dict[str, str]:
@@ -75,4 +112,4 @@ def env_with(env: dict[str, str], **extra: str) -> dict[str, str]:
     return out
 
 
-__all__ = ["INSTALL_LIB", "REPO_ROOT", "env_with", "executable", "processes", "read_logs", "stop_process", "wait_for_nodes"]
+__all__ = ["INSTALL_LIB", "REPO_ROOT", "RosProbe", "env_with", "executable", "processes", "read_logs", "stop_process", "wait_for_nodes"]

@@ -13,18 +13,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.ros.rosutil import executable, processes, read_logs, wait_for_nodes
+from tests.ros.rosutil import RosProbe, executable, processes, read_logs, wait_for_nodes
 
 pytestmark = pytest.mark.ros
 
 
 def test_controller_node_modes_guard_and_sim_time(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    import rclpy
     from geometry_msgs.msg import WrenchStamped
     from mof_msgs.msg import ActionChunk, ControllerStatus
     from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter_client import AsyncParameterClient
     from rclpy.qos import QoSProfile
     from rosgraph_msgs.msg import Clock
@@ -41,12 +38,8 @@ def test_controller_node_modes_guard_and_sim_time(ros_env, ros_domain_id, tmp_pa
     logs = tmp_path / "logs"
     with processes(cmd, env=ros_env, log_dir=logs):
         wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)
-        context = Context()
-        rclpy.init(context=context, domain_id=ros_domain_id)
-        try:
-            node = rclpy.create_node("controller_probe", context=context)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
+        with RosProbe(ros_domain_id, "controller_probe") as probe:
+            node, executor = probe.node, probe.executor
             qos = QoSProfile(depth=10)
             pub = {
                 "clock": node.create_publisher(Clock, "/clock", qos),
@@ -177,8 +170,6 @@ def test_controller_node_modes_guard_and_sim_time(ros_env, ros_domain_id, tmp_pa
             assert len(commands) == sent
             pub["chunk"].publish(messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, round(state["t"] * 1e9)))
             wait_for("tracking")
-        finally:
-            context.try_shutdown()
     assert "Traceback" not in read_logs(logs)
 
 
@@ -201,12 +192,9 @@ def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros
     takes a few hundred ms of the machine before any callback runs."""
     import array
 
-    import rclpy
     from geometry_msgs.msg import WrenchStamped
     from mof_msgs.msg import ActionChunk, ControllerStatus
     from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
@@ -219,12 +207,8 @@ def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros
     logs = tmp_path / "logs"
     with processes(cmd, env=ros_env, log_dir=logs):
         wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)
-        context = Context()
-        rclpy.init(context=context, domain_id=ros_domain_id)
-        try:
-            node = rclpy.create_node("controller_probe", context=context)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
+        with RosProbe(ros_domain_id, "controller_probe") as probe:
+            node, executor = probe.node, probe.executor
             qos = QoSProfile(depth=10)
             pub = {
                 "clock": node.create_publisher(Clock, "/clock", qos),
@@ -309,6 +293,4 @@ def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros
             assert count >= 0.5 * base_count, figures
             refused = [s for s in status if "chunk refused" in s.reason]
             assert refused and "too large" in refused[-1].reason, [s.reason for s in status[-3:]]
-        finally:
-            context.try_shutdown()
     assert "Traceback" not in read_logs(logs)

@@ -8,17 +8,17 @@ import time
 import numpy as np
 import pytest
 
-from tests.ros.rosutil import executable, processes, read_logs, wait_for_nodes
+from mof_ros import stack
+from sim_bridge.tasks import controller_overrides, make_task
+from tests.ros.rosutil import RosProbe, executable, processes, read_logs, wait_for_nodes
 
 pytestmark = pytest.mark.ros
+TASK = "lift_tray"
 
 
 def test_controller_tracks_a_chunk_in_the_simulator(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    import rclpy
     from mof_msgs.msg import ActionChunk, ControllerStatus
     from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, qos_profile_sensor_data
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
@@ -27,21 +27,18 @@ def test_controller_tracks_a_chunk_in_the_simulator(ros_env, ros_domain_id, tmp_
     from mof_ros import messages
     from tests.control.helpers import STATE_JOINTS, ee_poses, pinocchio_model
 
-    sim = [executable("sim_bridge_node"), "--ros-args", "--params-file", "config/sim_bridge.yaml", "-p", "low_dim:=true"]
+    sim = [executable("sim_bridge_node"), "--ros-args", "--params-file", "config/sim_bridge.yaml", "-p", "low_dim:=true",
+           "-p", f"task:={TASK}"]
     ctl = [executable("controller_node"), "--ros-args", "--params-file", "config/controller.yaml",
            "--params-file", "config/controller_sim.yaml", "-p", "use_sim_time:=true",
-           # the simulator's default task (lift_tray) is fixed-base: the controller moves only the
-           # upper body there, as `mof sim` runs it (the hands are compared in the base frame)
-           "-p", "ik.base_enabled:=false"]
+           # what the task sets on the controller (lift_tray is fixed-base: only the upper body
+           # moves), as `mof sim` runs it (the hands are compared in the base frame)
+           *stack.parameter_args(controller_overrides(make_task(TASK)))]
     logs = tmp_path / "logs"
     with processes(sim, ctl, env=ros_env, log_dir=logs):
         wait_for_nodes(ros_domain_id, ["sim_bridge_node", "controller_node"], timeout=90)
-        context = Context()
-        rclpy.init(context=context, domain_id=ros_domain_id)
-        try:
-            node = rclpy.create_node("controller_sim_probe", context=context)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
+        with RosProbe(ros_domain_id, "controller_sim_probe") as probe:
+            node, executor = probe.node, probe.executor
             got: dict[str, object] = {}
             status: list[ControllerStatus] = []
             node.create_subscription(Clock, "/clock", lambda m: got.__setitem__("clock", m), qos_profile_sensor_data)
@@ -120,6 +117,4 @@ def test_controller_tracks_a_chunk_in_the_simulator(ros_env, ros_domain_id, tmp_
             end = hands()
             for k in range(2):
                 np.testing.assert_allclose(end[k][:3, 3], start[k][:3, 3] + lift, atol=3e-3)
-        finally:
-            context.try_shutdown()
     assert "Traceback" not in read_logs(logs)

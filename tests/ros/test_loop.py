@@ -25,7 +25,8 @@ import pytest
 
 from mof_ros import messages as m
 from mof_ros import stack
-from tests.ros.rosutil import REPO_ROOT, processes, read_logs
+from sim_bridge.tasks import controller_overrides, make_task
+from tests.ros.rosutil import REPO_ROOT, RosProbe, processes, read_logs
 
 pytestmark = pytest.mark.ros
 REPLAN = 1.6
@@ -38,17 +39,11 @@ class LoopProbe:
     """Subscribes, on sim time, to what the loop publishes."""
 
     def __init__(self, domain_id: int) -> None:
-        import rclpy
         from mof_msgs.msg import ActionChunk, ControllerStatus, RouterWeights
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.parameter import Parameter
         from sensor_msgs.msg import JointState
 
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node("mof_test_loop_probe", context=self.context,
-                                      parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+        self.ros = RosProbe(domain_id, "mof_test_loop_probe", sim_time=True)
+        self.node = self.ros.node
         self.lock = threading.Lock()
         self.chunks: list[m.ActionChunkData] = []
         self.weights: list[m.RouterWeightsData] = []
@@ -59,10 +54,7 @@ class LoopProbe:
         sub(RouterWeights, "/mof/router_weights", lambda msg: self._add(self.weights, m.router_weights_from_msg(msg)), 10)
         sub(ControllerStatus, "/wbc/status", self._on_status, 50)
         sub(JointState, "/wbc/joint_command", self._on_command, 50)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.ros.spin_in_background()
 
     def _add(self, where: list, item: object) -> None:
         with self.lock:
@@ -87,9 +79,7 @@ class LoopProbe:
             time.sleep(0.1)
 
     def close(self) -> None:
-        self.executor.shutdown(timeout_sec=2.0)
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        self.ros.close()
 
 
 def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_holding(
@@ -100,7 +90,8 @@ def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_
            "-p", "task:=lift_tray", "-p", "low_dim:=true"]
     controller = [*stack.node("controller_node").executable(), *stack.node("controller_node").ros_args(sim=True),
                   "-p", f"scheduler.chunk_timeout_s:={CHUNK_TIMEOUT}",
-                  "-p", "ik.base_enabled:=false"]  # lift_tray is fixed-base, as `mof sim` runs it
+                  # what lift_tray sets on the controller (fixed base: upper body only), as `mof sim` runs it
+                  *stack.parameter_args(controller_overrides(make_task("lift_tray")))]
     policy = [*stack.node("policy_node").executable(), *stack.node("policy_node").ros_args(sim=True),
               "-p", "policy:=scripted", "-p", "task:=lift_tray", "-p", f"replan_period:={REPLAN}",
               "-p", "num_threads:=1"]
@@ -170,8 +161,9 @@ def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_
 @pytest.mark.xfail(
     strict=False,
     reason="open defect (issue 'The loop must be able to succeed'): in-process the scripted policy solves "
-    "lift_tray 20/20 through the same controller, but through the three processes the wrist forces rise to "
-    "65-880 N during the bimanual lift and the guard latches (0-1 of 3-4 episodes succeed); cause not found yet",
+    "lift_tray 20/20 through the same controller, also with 50 ms transport delays; through the three "
+    "processes on a loaded machine 1 of 3 episodes succeeded after the reset and latency fixes (docs/loop.md, "
+    "Known limits); the remaining cause is not found",
 )
 def test_the_scripted_policy_solves_lift_tray_through_the_three_processes(ros_env: dict[str, str],
                                                                           tmp_path: Path) -> None:

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from mof_ros.parameters import ParameterError, check_params_files, descriptions_from_yaml, params_files
-from tests.ros.rosutil import REPO_ROOT, executable, processes, read_logs, wait_for_nodes
+from tests.ros.rosutil import REPO_ROOT, RosProbe, executable, processes, read_logs, wait_for_nodes
 
 pytestmark = pytest.mark.ros
 
@@ -65,22 +65,14 @@ def _run_controller(extra: str | None, tmp_path: Path, env: dict[str, str], *arg
 
 def _declare_in_process(tmp_path: Path, text: str, domain: int) -> dict[str, object]:
     """Declare the controller's parameters on a real rclpy node whose command line has the files."""
-    import rclpy
-    from rclpy.context import Context
-
     from mof_core.control.config import ControllerConfig
     from mof_ros.parameters import declare_parameters, node_specs
 
     path = tmp_path / "extra.yaml"
     path.write_text(text)
     argv = ["controller_node", "--ros-args", "--params-file", CONTROLLER_YAML, "--params-file", str(path)]
-    context = Context()
-    rclpy.init(args=argv, context=context, domain_id=domain)
-    try:
-        node = rclpy.create_node("controller_node", context=context)
-        return declare_parameters(node, node_specs("controller_node", ControllerConfig().to_flat()), argv)
-    finally:
-        context.try_shutdown()
+    with RosProbe(domain, "controller_node", args=argv) as probe:
+        return declare_parameters(probe.node, node_specs("controller_node", ControllerConfig().to_flat()), argv)
 
 
 _BAD_VALUES = {
@@ -150,11 +142,8 @@ def _call(executor, client, request, timeout: float = 30.0):
 
 
 def test_running_nodes_describe_and_protect_their_parameters(ros_env, ros_domain_id, tmp_path) -> None:
-    import rclpy
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
 
     int_rate = tmp_path / "int_rate.yaml"
     int_rate.write_text("controller_node:\n  ros__parameters:\n    rate_hz: 100\n    guard:\n      torque_limit_nm: 12\n")
@@ -172,12 +161,8 @@ def test_running_nodes_describe_and_protect_their_parameters(ros_env, ros_domain
             wait_for_nodes(ros_domain_id, names, timeout=120)
         except TimeoutError:
             raise AssertionError(read_logs(logs)) from None
-        context = Context()
-        rclpy.init(context=context, domain_id=ros_domain_id)
-        try:
-            node = rclpy.create_node("mof_test_param_probe", context=context)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
+        with RosProbe(ros_domain_id, "mof_test_param_probe") as probe:
+            node, executor = probe.node, probe.executor
             described = {}
             for target in names:
                 listed = _call(executor, _service_client(node, ListParameters, f"/{target}/list_parameters", executor),
@@ -216,5 +201,3 @@ def test_running_nodes_describe_and_protect_their_parameters(ros_env, ros_domain
                 results.append(_call(executor, seed_setter, req).results[0])
             assert results[0].successful and not results[1].successful, results
             assert all(p.poll() is None for p in procs), read_logs(logs)
-        finally:
-            context.try_shutdown()

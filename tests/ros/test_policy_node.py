@@ -7,7 +7,6 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import pytest
 
 from mof_ros import messages as m
 from tests.ros._checkpoint import loop_checkpoint
-from tests.ros.rosutil import REPO_ROOT, executable, stop_process
+from tests.ros.rosutil import REPO_ROOT, RosProbe, executable, stop_process
 
 pytestmark = pytest.mark.ros
 PUBLISHER = str(REPO_ROOT / "tests" / "ros" / "_sensor_publisher.py")
@@ -31,24 +30,17 @@ class Listener:
     """Collects /mof/action_chunk and /mof/router_weights in this process (real rclpy)."""
 
     def __init__(self, domain_id: int) -> None:
-        import rclpy
         from mof_msgs.msg import ActionChunk, RouterWeights
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
 
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node("mof_test_policy_listener", context=self.context)
+        self.ros = RosProbe(domain_id, "mof_test_policy_listener")
+        self.node = self.ros.node
         self.chunks: list[tuple[float, m.ActionChunkData]] = []
         self.weights: list[m.RouterWeightsData] = []
         self.node.create_subscription(ActionChunk, "/mof/action_chunk",
                                       lambda msg: self.chunks.append((time.time(), m.action_chunk_from_msg(msg))), 10)
         self.node.create_subscription(RouterWeights, "/mof/router_weights",
                                       lambda msg: self.weights.append(m.router_weights_from_msg(msg)), 10)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.ros.spin_in_background()
 
     def wait_chunks(self, n: int, timeout: float, proc: subprocess.Popen) -> None:
         deadline = time.monotonic() + timeout
@@ -70,9 +62,7 @@ class Listener:
         return result.success, result.message
 
     def close(self) -> None:
-        self.executor.shutdown(timeout_sec=2.0)
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        self.ros.close()
 
 
 def _policy_node(checkpoint: Path, env: dict[str, str], log: Path, *extra: str) -> subprocess.Popen:

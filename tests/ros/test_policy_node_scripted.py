@@ -5,14 +5,13 @@ with /mof/router_weights silent."""
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
 import pytest
 
 from mof_ros import messages as m
-from tests.ros.rosutil import REPO_ROOT, executable, processes, read_logs
+from tests.ros.rosutil import REPO_ROOT, RosProbe, executable, processes, read_logs
 
 pytestmark = pytest.mark.ros
 CONFIG = REPO_ROOT / "config"
@@ -24,15 +23,11 @@ class Listener:
     """ActionChunk, RouterWeights, ObjectPoses and Odometry stamps, collected in this process."""
 
     def __init__(self, domain_id: int) -> None:
-        import rclpy
         from mof_msgs.msg import ActionChunk, ObjectPoses, RouterWeights
         from nav_msgs.msg import Odometry
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
 
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node("mof_test_scripted_listener", context=self.context)
+        self.ros = RosProbe(domain_id, "mof_test_scripted_listener")
+        self.node = self.ros.node
         self.chunks: list[m.ActionChunkData] = []
         self.weights: list[object] = []
         self.objects: list[m.ObjectPosesData] = []
@@ -41,10 +36,7 @@ class Listener:
         self.node.create_subscription(RouterWeights, "/mof/router_weights", self.weights.append, 10)
         self.node.create_subscription(ObjectPoses, "/mof/object_poses", lambda msg: self.objects.append(m.object_poses_from_msg(msg)), 50)
         self.node.create_subscription(Odometry, "/odom", lambda msg: self.odom_stamps.add(m.stamp_to_ns(msg.header.stamp)), 50)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.ros.spin_in_background()
 
     def call_reset(self) -> bool:
         from std_srvs.srv import Trigger
@@ -58,9 +50,7 @@ class Listener:
         return bool(future.done() and future.result().success)
 
     def close(self) -> None:
-        self.executor.shutdown(timeout_sec=2.0)
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        self.ros.close()
 
 
 def test_scripted_policy_node_plans_from_the_live_state_of_the_simulator(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -9,6 +9,7 @@ import pytest
 
 from mof_ros import messages as m
 from mof_ros.recorder import McapRecorder, TopicRecorder, message_definition, read_messages, read_metadata
+from tests.ros.rosutil import RosProbe
 
 pytestmark = pytest.mark.ros
 
@@ -25,24 +26,18 @@ def test_message_definition_lists_every_dependency_once() -> None:
 
 
 def test_recorded_messages_decode_to_what_was_published(tmp_path, ros_domain_id: int) -> None:
-    import rclpy
     from mof_msgs.msg import RouterWeights
-    from rclpy.context import Context
     from sensor_msgs.msg import JointState
 
     path = tmp_path / "run.mcap"
     recorder = McapRecorder(path, {"/mof/router_weights": "mof_msgs/msg/RouterWeights",
                                    "/joint_states": "sensor_msgs/msg/JointState"})
-    context = Context()
-    rclpy.init(context=context, domain_id=ros_domain_id)
     per_step = np.random.default_rng(1).dirichlet(np.ones(4), size=16)
-    try:
-        node = rclpy.create_node("mof_test_recorder", context=context)
+    with RosProbe(ros_domain_id, "mof_test_recorder") as probe:
+        node = probe.node
         topic_recorder = TopicRecorder(node, recorder)
         pub_w = node.create_publisher(RouterWeights, "/mof/router_weights", 10)
         pub_j = node.create_publisher(JointState, "/joint_states", 10)
-        executor = rclpy.executors.SingleThreadedExecutor(context=context)
-        executor.add_node(node)
         deadline = time.monotonic() + 20.0
         sent = 0
         while time.monotonic() < deadline and recorder.counts["/mof/router_weights"] < 3:
@@ -50,11 +45,8 @@ def test_recorded_messages_decode_to_what_was_published(tmp_path, ros_domain_id:
                                                   1_000_000_000 + sent))
             pub_j.publish(m.joint_state_to_msg(["a", "b"], [0.5, -0.5], [0.0, 1.0], sent))
             sent += 1
-            executor.spin_once(timeout_sec=0.05)
+            probe.executor.spin_once(timeout_sec=0.05)
         topic_recorder.destroy()
-        node.destroy_node()
-    finally:
-        context.try_shutdown()
     recorder.add_metadata("episode", {"index": 0, "success": True})
     recorder.close()
     assert recorder.counts["/mof/router_weights"] >= 3
@@ -100,21 +92,16 @@ def test_recording_killed_with_sigkill_is_readable_up_to_the_last_flush(tmp_path
     import subprocess
     import sys
 
-    import rclpy
-    from rclpy.context import Context
+    from mof_msgs.msg import RouterWeights
 
     path = tmp_path / "run.mcap"
     proc = subprocess.Popen([sys.executable, "-c", _RECORDER_PROCESS, str(path)], env=ros_env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    context = Context()
-    rclpy.init(context=context, domain_id=ros_domain_id)
+    probe = RosProbe(ros_domain_id, "mof_test_crash_publisher")
     sent = 0
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "recording"
-        node = rclpy.create_node("mof_test_crash_publisher", context=context)
-        from mof_msgs.msg import RouterWeights
-
-        pub = node.create_publisher(RouterWeights, "/mof/router_weights", 100)
+        pub = probe.node.create_publisher(RouterWeights, "/mof/router_weights", 100)
         deadline = time.monotonic() + 30.0
         while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -133,7 +120,7 @@ def test_recording_killed_with_sigkill_is_readable_up_to_the_last_flush(tmp_path
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
-        context.try_shutdown()
+        probe.close()
     assert proc.returncode == -signal.SIGKILL
     recovered = list(read_messages(path))
     stamps = [msg.header.stamp.nanosec for _, _, msg in recovered]

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.ros.rosutil import executable, processes, read_logs, wait_for_nodes
+from tests.ros.rosutil import RosProbe, executable, processes, read_logs, wait_for_nodes
 
 pytestmark = pytest.mark.ros
 
@@ -35,11 +35,8 @@ def _seconds(stamp) -> float:  # type: ignore[no-untyped-def]
 
 
 def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_path) -> None:
-    import rclpy
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image, JointState
     from std_srvs.srv import Trigger
@@ -49,12 +46,8 @@ def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_pa
     cmd = [executable("sim_bridge_node"), "--ros-args", "--params-file", "config/sim_bridge.yaml", "-p", "seed:=-1"]
     with processes(cmd, env=ros_env, log_dir=tmp_path / "logs"):
         wait_for_nodes(ros_domain_id, ["sim_bridge_node"], timeout=60)
-        context = Context()
-        rclpy.init(context=context, domain_id=ros_domain_id)
-        try:
-            node = rclpy.create_node("sim_bridge_probe", context=context)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
+        with RosProbe(ros_domain_id, "sim_bridge_probe") as probe:
+            node, executor = probe.node, probe.executor
             got: dict[str, list] = {}
             topics = {
                 "/clock": Clock, "/joint_states": JointState, "/odom": Odometry,
@@ -172,8 +165,6 @@ def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_pa
             assert success.success is False and "lift_tray" in success.message
             reset = call("/sim/reset_episode")
             assert reset.success and reset.message == "seed=1000001", reset.message
-        finally:
-            context.try_shutdown()
     logs = read_logs(tmp_path / "logs")
     assert "refused /wbc/joint_command" in logs and "not finite" in logs
     assert "Traceback" not in logs
@@ -182,28 +173,19 @@ def test_sim_bridge_node_topics_commands_services(ros_env, ros_domain_id, tmp_pa
 def test_sim_bridge_node_steps_with_use_sim_time(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """With use_sim_time:=true (as a launch file sets on every node) the simulator still steps:
     /clock messages keep coming and their time advances (it steps on the steady clock)."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rosgraph_msgs.msg import Clock
 
     cmd = [executable("sim_bridge_node"), "--ros-args", "--params-file", "config/sim_bridge.yaml",
            "-p", "low_dim:=true", "-p", "use_sim_time:=true"]
     with processes(cmd, env=ros_env, log_dir=tmp_path / "logs"):
         wait_for_nodes(ros_domain_id, ["sim_bridge_node"], timeout=60)
-        context = Context()
-        rclpy.init(context=context, domain_id=ros_domain_id)
-        try:
-            node = rclpy.create_node("sim_time_probe", context=context)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
+        with RosProbe(ros_domain_id, "sim_time_probe") as probe:
+            node, executor = probe.node, probe.executor
             clocks: list[float] = []
             node.create_subscription(Clock, "/clock", lambda m: clocks.append(_seconds(m.clock)), 10)
             deadline = time.monotonic() + 60  # liveness only
             while len(clocks) < 100 and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.05)
-        finally:
-            context.try_shutdown()
     assert len(clocks) >= 100, f"{len(clocks)} /clock messages\n{read_logs(tmp_path / 'logs')}"
     assert np.all(np.diff(clocks) > 0) and clocks[-1] - clocks[0] > 0.5, clocks[:3] + clocks[-3:]
 

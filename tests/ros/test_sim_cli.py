@@ -224,8 +224,10 @@ def test_a_sigkilled_mof_sim_leaves_no_node_running(ros_env: dict[str, str], ros
         proc.wait()
     start = time.monotonic()
     try:
-        while any(process_alive(p) for p in pids.values()):  # a liveness timeout, not a speed bound
-            assert time.monotonic() - start < 30.0, {n: p for n, p in pids.items() if process_alive(p)}
+        # a liveness timeout, not a speed bound: issue 13 asks for 5 s (measured: docs/loop.md), the rest is
+        # margin for a loaded machine; the figure is printed
+        while any(process_alive(p) for p in pids.values()):
+            assert time.monotonic() - start < 15.0, {n: p for n, p in pids.items() if process_alive(p)}
             time.sleep(0.05)
     finally:
         for pid in pids.values():

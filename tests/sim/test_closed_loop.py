@@ -99,6 +99,26 @@ def test_the_guard_latches_in_the_cycle_of_the_first_over_limit_wrench(make_env)
     assert all(s <= result.guard_latch_time_s for s, _ in result.chunk_times)
 
 
+def test_transport_delays_reach_the_guard_and_the_motion_late(make_env) -> None:
+    """The controller sees each wrench state_delay_s after the simulator measured it, so the guard
+    latches that much after the first over-limit contact; the readings and the commands arrive
+    late, so the press hits later than in lockstep."""
+    env = make_env("lift_tray")
+    lockstep = ClosedLoop("lift_tray", PressIntoTable(), ClosedLoopConfig(zero_latency=True, episode_time=2.0),
+                          env=env).run_episode(SEED)  # fmt: skip
+    delayed = ClosedLoop("lift_tray", PressIntoTable(),
+                         ClosedLoopConfig(zero_latency=True, episode_time=2.0, state_delay_s=0.05, command_delay_s=0.03),
+                         env=env).run_episode(SEED)  # fmt: skip
+    assert lockstep.guard_latched and delayed.guard_latched
+    assert lockstep.first_over_limit_s is not None and delayed.first_over_limit_s is not None
+    assert delayed.guard_latch_time_s is not None and lockstep.guard_latch_time_s is not None
+    assert lockstep.guard_latch_time_s - lockstep.first_over_limit_s <= CYCLE + 1e-9
+    assert delayed.guard_latch_time_s - delayed.first_over_limit_s == pytest.approx(0.05, abs=CYCLE + 1e-9)
+    # the first reading arrives 0.05 s late and the first command 0.03 s after that: contact comes
+    # later (not 0.08 s later: the target runs on the clock and the controller catches up)
+    assert delayed.first_over_limit_s > lockstep.first_over_limit_s + CYCLE
+
+
 def _tiny_policy():  # type: ignore[no-untyped-def]
     from mof_core.normalizer import FrameNormalizer
     from mof_core.policy import build_policy, preset
@@ -149,8 +169,54 @@ def test_transform_actions_moves_poses_and_keeps_grippers() -> None:
     np.testing.assert_allclose(transform_actions(moved, np.linalg.inv(transform)), action, atol=1e-12)
 
 
+class Recorded:
+    """A policy whose planned chunks are kept (the hooks are passed through)."""
+
+    def __init__(self, inner: LearnedPolicy) -> None:
+        self.inner = inner
+        self.channel_names = inner.channel_names
+        self.chunks: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.chunks = []
+
+    def seed(self, seed: int) -> None:
+        self.inner.seed(seed)
+
+    def observe(self, env) -> None:  # type: ignore[no-untyped-def]
+        self.inner.observe(env)
+
+    def plan(self, obs):  # type: ignore[no-untyped-def]
+        actions, info = self.inner.plan(obs)
+        self.chunks.append(np.array(actions))
+        return actions, info
+
+
+def test_a_learned_episode_is_a_function_of_its_seed(make_env) -> None:
+    """The sampling noise is seeded per episode: the same seed gives the same chunks whatever ran
+    before it in the worker, another seed other ones."""
+    torch.set_num_threads(1)
+    env = make_env("lift_tray")
+    policy = Recorded(LearnedPolicy(_tiny_policy()))
+    loop = ClosedLoop("lift_tray", policy, ClosedLoopConfig(zero_latency=True, episode_time=1.7), env=env)
+
+    def chunks(seed: int) -> np.ndarray:
+        loop.run_episode(seed)
+        return np.stack(policy.chunks)
+
+    first = chunks(SEED)
+    chunks(SEED + 1)
+    torch.randn(100)  # someone else drew from the global generator in between
+    again, other = chunks(SEED), chunks(SEED + 1)
+    assert first.shape[0] == 2  # planned at 0 and 1.6 s
+    np.testing.assert_array_equal(first, again)
+    assert np.abs(first - other).max() > 1e-3
+
+
 @pytest.mark.parametrize("bad", [{"replan_period": 0.0}, {"action_dt": -0.2}, {"episode_time": float("nan")},
-                                 {"fixed_latency_s": -0.1}])  # fmt: skip
+                                 {"fixed_latency_s": -0.1}, {"state_delay_s": -0.01},
+                                 {"command_delay_s": float("inf")}])  # fmt: skip
 def test_config_refuses_bad_timing(bad: dict[str, float]) -> None:
     with pytest.raises(ValueError, match=next(iter(bad))):
         ClosedLoopConfig(**bad)  # type: ignore[arg-type]

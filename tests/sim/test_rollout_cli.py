@@ -49,6 +49,19 @@ def test_rollout_fixed_latency_is_the_latency_of_every_chunk(capsys) -> None:  #
         assert "--latency" in capsys.readouterr().err
 
 
+def test_rollout_transport_delays_and_controller_overrides(capsys) -> None:  # type: ignore[no-untyped-def]
+    args = ["rollout", "--policy", "scripted", "--task", "lift_tray", "--episodes", "1", "--episode-time", "1.0"]
+    assert main([*args, "--state-delay", "0.05", "--command-delay", "0.02", "--controller-set", "ik.ee_gain=0.1",
+                 "--json"]) == 0  # fmt: skip
+    out = _last_json(capsys)
+    assert (out["spec"]["state_delay_s"], out["spec"]["command_delay_s"]) == (0.05, 0.02)
+    assert out["spec"]["controller_overrides"] == ["ik.ee_gain=0.1"]
+    for bad, says in ((["--controller-set", "ik.nope=1"], "ik.nope"), (["--state-delay", "-0.1"], "--state-delay"),
+                      (["--command-delay", "2"], "--command-delay")):  # fmt: skip
+        assert main([*args, *bad]) == 2
+        assert says in capsys.readouterr().err
+
+
 def test_rollout_refuses_training_seeds_and_ambiguous_policies(capsys) -> None:  # type: ignore[no-untyped-def]
     assert main(["rollout", "--policy", "scripted", "--task", "lift_tray", "--episodes", "2", "--seed", "5"]) == 2
     assert "held-out" in capsys.readouterr().err

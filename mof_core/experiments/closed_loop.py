@@ -1,0 +1,535 @@
+"""The paper's closed-loop protocol on a simulated task: every variant trained on the same
+demonstrations, its last checkpoints rolled out on held-out seeds (``mof experiment``).
+
+Protocol (App. C, scaled to this machine). For each variant v and training seed s (a *cell*):
+
+1. train v with seed s on the task's demonstrations (one store for every cell: generated once into
+   ``OUT/demos`` by ``mof demos``, or ``--data STORE``), the same steps and hyperparameters for
+   all (`ExperimentSettings.run_config`: a ``mof train`` run config, checkpoints every
+   ``checkpoint_every`` steps);
+2. roll out each of the last K checkpoints on the same N held-out seeds (`sim_bridge.tasks.
+   EVAL_SEEDS`, refused by ``mof demos``) in ``mof rollout``'s closed loop, with a fixed
+   inference latency (0.25 s of sim time per chunk, as the main job: a loaded machine's
+   wall-clock latency would otherwise decide the result);
+3. the cell's success rate is the mean over its K checkpoints, p_{v,s} = (1/K) Σ_k p_{v,s,k}.
+
+Per variant: the mean over seeds p̄_v ± its standard error over seeds (`report.mean_and_sem`).
+The oracle frame is the single-frame DP variant (``dp_<frame>``) with the highest p̄, chosen
+after the fact as in the paper's Table 1 (so it is biased upward: the max of noisy means); every
+variant's difference to it is Δ_v = p̄_v − p̄_oracle, with SE √(SE_v² + SE_oracle²) (the seeds of
+two variants are independent runs). The worst frame is the lowest single-frame DP.
+
+Layout of OUT::
+
+    settings.json                 the experiment's settings (a second run must agree)
+    demos/, demos.json            the demonstrations and ``mof demos``'s summary
+    cells/<variant>/seed_<s>/     a ``mof train`` run dir (checkpoints/, latest, metrics.jsonl)
+        eval/step_<n>.json        the rollouts of one checkpoint (per-episode results)
+        cell.json                 written last: the cell is finished (trained and evaluated)
+    results.json, results.md, results.png     the merge of every finished cell
+
+Resumable: a cell with ``cell.json`` is not touched again; an interrupted one resumes training
+from its ``latest`` checkpoint and re-runs only the checkpoints without an ``eval`` file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import io
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mof_core.experiments.report import (
+    RESULTS_FILE,
+    bar_panel,
+    format_mean_sem,
+    mean_and_sem,
+    new_figure,
+    require_same_settings,
+    save_figure,
+)
+
+#: what ``scripts/main-job`` trains lift_tray with, on top of the ``lowdim`` run preset (lr 1e-3,
+#: a [64, 128] U-Net): the paper's sim horizon 16, 8 executed actions, DDIM 50 training / 16
+#: inference steps, batch 32, 50 warmup steps
+MAIN_JOB_OVERRIDES: tuple[str, ...] = (
+    "policy.horizon=16", "policy.n_action_steps=8", "policy.scheduler.num_train_timesteps=50",
+    "policy.scheduler.num_inference_steps=16", "train.batch_size=32", "train.warmup_steps=50", "train.log_every=100",
+)
+#: TrainConfig fields the settings own (each has its own flag); an override may not set them
+OWNED_TRAIN_KEYS = ("steps", "seed", "checkpoint_every", "num_threads")
+#: settings an experiment directory may gain between invocations (more variants, more seeds)
+GROWING_KEYS = ("variants", "seeds")
+SETTINGS_FILE = "settings.json"
+DEMOS_DIR = "demos"
+DEMOS_SUMMARY = "demos.json"
+CELLS_DIR = "cells"
+CELL_FILE = "cell.json"
+EVAL_DIR = "eval"
+TABLE_FILE = "results.md"
+CHART_FILE = "results.png"
+#: the first held-out seed (= sim_bridge.tasks.EVAL_SEEDS.start; checked in __post_init__)
+FIRST_EVAL_SEED = 1_000_000
+
+
+def single_frame_dp_variants() -> tuple[str, ...]:
+    """The variants the oracle and the worst frame are chosen among: ``dp_<frame>``, each frame."""
+    from mof_core.frames import FRAME_NAMES
+
+    return tuple(f"dp_{frame}" for frame in FRAME_NAMES)
+
+
+@dataclass
+class ExperimentSettings:
+    """What every cell of one experiment shares (saved as ``settings.json``)."""
+
+    task: str
+    variants: tuple[str, ...]
+    #: training seeds (initial weights and batch order; the demonstrations are the same)
+    seeds: tuple[int, ...] = (0, 1, 2)
+    steps: int = 2000
+    checkpoint_every: int = 250
+    #: checkpoints evaluated per cell (the last ones, by step)
+    last_k: int = 3
+    #: held-out episodes per evaluated checkpoint: seeds first_eval_seed … + episodes − 1
+    episodes: int = 20
+    first_eval_seed: int = FIRST_EVAL_SEED
+    #: a ``mof train`` preset (``lowdim``, ``tiny``…) and ``--set`` overrides on top of it; the
+    #: task's objects are observed (``policy.objects``) unless an override says otherwise
+    preset: str = "lowdim"
+    overrides: tuple[str, ...] = MAIN_JOB_OVERRIDES
+    #: scripted demonstrations generated into OUT/demos (seeds 0 … demo_episodes − 1) unless
+    #: ``data`` names an existing store
+    demo_episodes: int = 40
+    data: str | None = None
+    #: sim seconds each chunk's inference takes in the rollouts
+    latency_s: float = 0.25
+    #: sim seconds per evaluation episode (None: twice the task's limit, as ``mof rollout``)
+    episode_time: float | None = None
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        from mof_core.train.config import parse_override
+        from sim_bridge.rollout_cli import eval_seeds
+        from sim_bridge.tasks import EVAL_SEEDS, TASKS
+
+        if EVAL_SEEDS.start != FIRST_EVAL_SEED:
+            raise RuntimeError("FIRST_EVAL_SEED no longer equals sim_bridge.tasks.EVAL_SEEDS.start")
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
+        self.variants, self.seeds, self.overrides = tuple(self.variants), tuple(self.seeds), tuple(self.overrides)
+        if not self.variants or len(set(self.variants)) != len(self.variants):
+            raise ValueError(f"variants must be distinct and at least one, got {list(self.variants)}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or not all(_is_int(s) and s >= 0 for s in self.seeds):
+            raise ValueError(f"seeds must be distinct integers >= 0 and at least one, got {list(self.seeds)}")
+        for name in ("steps", "checkpoint_every", "last_k", "episodes", "demo_episodes", "num_threads"):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        saved = math.ceil(self.steps / self.checkpoint_every)  # every checkpoint_every steps and at the end
+        if saved < self.last_k:
+            raise ValueError(f"last_k={self.last_k} checkpoints, but {self.steps} steps with checkpoint_every="
+                             f"{self.checkpoint_every} save only {saved}")
+        eval_seeds(self.first_eval_seed, self.episodes)  # ValueError unless all are held out
+        if not (math.isfinite(self.latency_s) and self.latency_s >= 0):
+            raise ValueError(f"latency_s must be a number of seconds >= 0, got {self.latency_s!r}")
+        if self.episode_time is not None and not (math.isfinite(self.episode_time) and self.episode_time > 0):
+            raise ValueError(f"episode_time must be None or seconds > 0, got {self.episode_time!r}")
+        for text in self.overrides:
+            path, _ = parse_override(text)
+            if path[0] == "train" and path[1] in OWNED_TRAIN_KEYS:
+                raise ValueError(f"override {text!r}: train.{path[1]} is a setting of its own "
+                                 f"(--{path[1].replace('_', '-')}), not an override")
+        if self.data is not None:
+            self.data = str(Path(self.data).resolve())
+        for variant in self.variants:  # every variant builds a valid config (before anything runs)
+            try:
+                self.run_config(variant, self.seeds[0])
+            except ValueError as exc:
+                raise ValueError(f"variant {variant!r}: {exc}") from exc
+
+    def run_config(self, variant: str, seed: int) -> Any:
+        """The ``mof train`` run config of one cell: ``PRESET:VARIANT`` with the task's objects,
+        the overrides and the settings' steps, seed, checkpoint interval and threads."""
+        from mof_core.policy.config import PolicyConfig
+        from mof_core.train.config import load_run_config
+        from sim_bridge.tasks import TASKS
+
+        objects = json.dumps(list(TASKS[self.task].objects))
+        owned = [f"train.steps={self.steps}", f"train.seed={seed}", f"train.checkpoint_every={self.checkpoint_every}",
+                 f"train.num_threads={self.num_threads}"]
+        run = load_run_config(f"{self.preset}:{variant}", [f"policy.objects={objects}", *self.overrides, *owned])
+        PolicyConfig.from_dict(run.policy)  # ValueError for a policy override that does not fit
+        return run
+
+    def cells(self) -> list[tuple[str, int]]:
+        return [(v, s) for v in self.variants for s in self.seeds]
+
+    def eval_seeds(self) -> list[int]:
+        from sim_bridge.rollout_cli import eval_seeds
+
+        return eval_seeds(self.first_eval_seed, self.episodes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ExperimentSettings:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown experiment settings {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def parse_cell(text: str) -> tuple[str, int]:
+    """``"VARIANT:SEED"`` → (variant, seed)."""
+    variant, sep, seed = text.rpartition(":")
+    if not sep or not variant or not seed.isdigit():
+        raise ValueError(f"a cell is VARIANT:SEED (e.g. mof_moe:0), got {text!r}")
+    return variant, int(seed)
+
+
+def cell_dir(out: str | Path, variant: str, seed: int) -> Path:
+    return Path(out) / CELLS_DIR / variant / f"seed_{seed}"
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    """Write atomically (a reader never sees half a file; an interrupted write leaves none)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Exclusive lock of the experiment directory (per-cell commands may start together)."""
+    with open(out / ".lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def register(settings: ExperimentSettings, out: Path) -> ExperimentSettings:
+    """Record the settings in ``OUT/settings.json``: refused (ValueError) when the directory holds
+    an experiment with other settings; new variants and seeds are added. Returns all of them."""
+    with _locked(out):
+        path = out / SETTINGS_FILE
+        merged = settings.to_dict()
+        if path.exists():
+            old = json.loads(path.read_text())
+            require_same_settings(out, merged, old, GROWING_KEYS, f"the experiment in {path} (use another --out)")
+            for key in GROWING_KEYS:
+                merged[key] = [*old[key], *(x for x in merged[key] if x not in old[key])]
+        _write_json(path, merged)
+    return ExperimentSettings.from_dict(merged)
+
+
+def ensure_demos(settings: ExperimentSettings, out: Path, progress: bool = True) -> Path:
+    """The demonstration store every cell trains on: ``settings.data``, or ``OUT/demos``
+    generated once by ``mof demos`` (low-dimensional; finished when ``demos.json`` exists)."""
+    from mof_core.data.store import EpisodeStore
+
+    if settings.data is not None:
+        store_path = Path(settings.data)
+    else:
+        store_path = out / DEMOS_DIR
+        with _locked(out):
+            if not (out / DEMOS_SUMMARY).exists():
+                import argparse
+
+                from sim_bridge import demos_cli
+
+                parser = argparse.ArgumentParser(prog="mof demos")
+                demos_cli.add_arguments(parser)
+                args = parser.parse_args(["--task", settings.task, "--episodes", str(settings.demo_episodes),
+                                          "--out", str(store_path), "--low-dim", "--overwrite", "--json"])
+                printed = io.StringIO()
+                with contextlib.redirect_stdout(printed), _quiet_stderr(not progress):
+                    code = demos_cli.run(args)
+                if code != 0:
+                    raise RuntimeError(f"mof demos --task {settings.task} failed (exit code {code})")
+                (out / DEMOS_SUMMARY).write_text(printed.getvalue().strip().splitlines()[-1] + "\n")
+    store = EpisodeStore.open(store_path)  # FileNotFoundError / ValueError for a missing or broken one
+    if store.attrs.get("task") != settings.task:
+        raise ValueError(f"store {store_path} holds {store.attrs.get('task')!r} demonstrations, not {settings.task!r}")
+    return store_path
+
+
+@contextlib.contextmanager
+def _quiet_stderr(quiet: bool) -> Iterator[None]:
+    if not quiet:
+        yield
+        return
+    with contextlib.redirect_stderr(io.StringIO()):
+        yield
+
+
+def _train_cell(run: Any, store_path: Path, directory: Path, progress: bool) -> dict[str, Any]:
+    """Train one cell to ``run.train.steps``, resuming from its ``latest`` checkpoint if any."""
+    from mof_core.data.store import EpisodeStore
+    from mof_core.train.checkpoint import LATEST, load_checkpoint
+    from mof_core.train.loop import train
+    from mof_core.train.setup import prepare_training
+
+    resume = None
+    if (directory / LATEST).exists():
+        resume = load_checkpoint(directory / LATEST, for_resume=True)
+        _require_same_run(resume.run_config, run, directory)
+        assert resume.train_state is not None
+        if resume.train_state.step >= run.train.steps:
+            return {"steps": resume.train_state.step, "final_loss": resume.config["extra"].get("loss"), "trained_steps": 0}
+    elif directory.exists():
+        shutil.rmtree(directory)  # an interrupted start that saved no checkpoint: start clean
+    start = resume.train_state.step if resume is not None and resume.train_state is not None else 0
+    setup = prepare_training(run, EpisodeStore.open(store_path), resume=resume, progress=False)
+    result = train(setup.policy, setup.sampler, setup.normalizer, run, directory, resume=resume, progress=progress,
+                   extra={"data": str(Path(store_path).resolve()), "train_episodes": len(setup.sampler.episodes)})
+    return {"steps": result.steps, "final_loss": result.final_loss, "trained_steps": result.steps - start}
+
+
+def _require_same_run(saved: Any, wanted: Any, directory: Path) -> None:
+    from mof_core.policy.config import PolicyConfig
+
+    a = {"policy": PolicyConfig.from_dict(saved.policy).to_dict(), "train": saved.train.to_dict()}
+    b = {"policy": PolicyConfig.from_dict(wanted.policy).to_dict(), "train": wanted.train.to_dict()}
+    if a != b:
+        keys = [f"{s}.{k}" for s in a for k in sorted(set(a[s]) | set(b[s])) if a[s].get(k) != b[s].get(k)]
+        raise ValueError(f"{directory}: its checkpoint was trained with another run config ({', '.join(keys)}); "
+                         "delete the cell directory to retrain it")
+
+
+def _evaluate_cell(settings: ExperimentSettings, directory: Path, workers: int, progress: bool) -> list[dict[str, Any]]:
+    """One row per evaluated checkpoint (the last K): ``mof rollout``'s summary and episodes."""
+    from mof_core.train.checkpoint import read_checkpoint_config
+    from mof_core.train.eval_cli import last_checkpoints
+    from sim_bridge.rollout_cli import RolloutSpec, run_episodes, summarize
+
+    seeds = settings.eval_seeds()
+    (directory / EVAL_DIR).mkdir(exist_ok=True)
+    rows = []
+    for path in last_checkpoints(directory, settings.last_k):
+        saved = directory / EVAL_DIR / f"{path.name}.json"
+        if saved.exists():
+            rows.append(json.loads(saved.read_text()))
+            continue
+        _, config = read_checkpoint_config(path)
+        spec = RolloutSpec(task=settings.task, checkpoint=str(path), fixed_latency_s=settings.latency_s,
+                           episode_time=settings.episode_time)  # fmt: skip
+        per_episode = run_episodes(spec, seeds, workers, progress=progress)
+        row = {"checkpoint": path.name, "step": config["step"], **summarize(per_episode), "per_episode": per_episode}
+        _write_json(saved, row)
+        rows.append(row)
+    return rows
+
+
+def run_cell(settings: ExperimentSettings, out: str | Path, variant: str, seed: int, store_path: str | Path,
+             workers: int = 1, progress: bool = True) -> dict[str, Any]:
+    """Train and evaluate one cell (or return its ``cell.json`` when it is finished)."""
+    from mof_core.train.eval_cli import aggregate
+
+    directory = cell_dir(out, variant, seed)
+    done = directory / CELL_FILE
+    if done.exists():
+        return dict(json.loads(done.read_text()))
+    t0 = time.monotonic()
+    trained = _train_cell(settings.run_config(variant, seed), Path(store_path), directory, progress)
+    t1 = time.monotonic()
+    rows = _evaluate_cell(settings, directory, workers, progress)
+    total = aggregate(rows)  # mean over the checkpoints (± their SE) and the pooled rate
+    cell = {"variant": variant, "seed": seed, "success_rate": total["mean_success_rate"], **total,
+            "per_checkpoint": [{k: v for k, v in r.items() if k != "per_episode"} for r in rows],
+            "train": trained, "train_s": round(t1 - t0, 1), "eval_s": round(time.monotonic() - t1, 1)}
+    _write_json(done, cell)
+    return cell
+
+
+def _init_cell_worker(num_threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(num_threads)
+
+
+def _cell_job(job: tuple[ExperimentSettings, str, str, int, str]) -> dict[str, Any]:
+    settings, out, variant, seed, store_path = job
+    # a pool worker is daemonic (no processes of its own): its rollouts run in it
+    return run_cell(settings, out, variant, seed, store_path, workers=1, progress=False)
+
+
+def run_experiment(settings: ExperimentSettings, out: str | Path, workers: int = 1,
+                   only: Sequence[tuple[str, int]] | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run the cells not finished yet (all of them, or ``only``), then merge. ``workers`` > 1
+    runs cells in that many processes (spawn, ``num_threads`` torch threads each); one pending
+    cell gets them for its rollouts instead. With ``only`` (one command per cell on a cluster)
+    nothing is merged: returns ``{"cells": [...]}`` and `merge` combines them afterwards."""
+    from tqdm import tqdm
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    cells = settings.cells()
+    if only is not None:
+        unknown = [f"{v}:{s}" for v, s in only if (v, s) not in cells]
+        if unknown:
+            raise ValueError(f"cells {unknown} are not among the variants {list(settings.variants)} × seeds "
+                             f"{list(settings.seeds)}")
+        cells = list(dict.fromkeys(only))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    register(settings, out)
+    store_path = ensure_demos(settings, out, progress)
+    pending = [c for c in cells if not (cell_dir(out, *c) / CELL_FILE).exists()]
+    bar = tqdm(total=len(cells), initial=len(cells) - len(pending), desc=f"experiment {settings.task}", unit="cell",
+               file=sys.stderr, disable=not progress, dynamic_ncols=True)
+    results = []
+
+    def done(cell: dict[str, Any]) -> None:
+        results.append(cell)
+        bar.update(1)
+        bar.set_postfix_str(f"{cell['variant']}:{cell['seed']} {100 * cell['success_rate']:.0f} %")
+
+    if workers == 1 or len(pending) <= 1:
+        _init_cell_worker(settings.num_threads)
+        for variant, seed in pending:
+            done(run_cell(settings, out, variant, seed, store_path, workers=workers, progress=progress))
+    else:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        jobs = [(settings, str(out), v, s, str(store_path)) for v, s in pending]
+        with ctx.Pool(min(workers, len(pending)), initializer=_init_cell_worker, initargs=(settings.num_threads,)) as pool:
+            for cell in pool.imap_unordered(_cell_job, jobs):
+                done(cell)
+            pool.close()  # let the workers exit on their own (the with block would terminate them)
+            pool.join()
+    bar.close()
+    if only is not None:
+        return {"cells": [run_cell(settings, out, v, s, store_path) for v, s in cells]}
+    return merge(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# Merge, oracle frame, table and chart
+
+
+def oracle_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The oracle and worst frame among the single-frame DP variants present (by mean success,
+    the first in order on a tie) and, for every variant, Δ to the oracle ± its SE (points are
+    fractions here: 0.05 = 5 points). Empty oracle/worst (None) when no ``dp_<frame>`` ran."""
+    dp = [n for n in variants if n in single_frame_dp_variants()]
+    if not dp:
+        return {"oracle": None, "worst": None, "worst_minus_oracle": None, "delta_to_oracle": {}}
+    oracle = max(dp, key=lambda n: variants[n]["success_rate"])  # max/min keep the first of equals
+    worst = min(dp, key=lambda n: variants[n]["success_rate"])
+    o, o_se = variants[oracle]["success_rate"], variants[oracle]["success_rate_sem"]
+    deltas = {}
+    for name, v in variants.items():
+        se = 0.0 if name == oracle else math.hypot(v["success_rate_sem"], o_se)
+        deltas[name] = {"delta": v["success_rate"] - o, "delta_sem": se}
+    return {"oracle": oracle, "worst": worst, "worst_minus_oracle": variants[worst]["success_rate"] - o,
+            "delta_to_oracle": deltas}
+
+
+def merge(out: str | Path) -> dict[str, Any]:
+    """Combine every finished cell of ``OUT`` (its settings from ``settings.json``): per variant
+    the mean success over its seeds ± SE, the oracle comparison, the cells not finished yet;
+    writes ``results.json``, ``results.md`` and ``results.png``."""
+    out = Path(out)
+    path = out / SETTINGS_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{out} holds no experiment ({SETTINGS_FILE} is missing)")
+    settings = ExperimentSettings.from_dict(json.loads(path.read_text()))
+    cells: dict[str, dict[str, Any]] = {}
+    missing = []
+    for variant, seed in settings.cells():
+        f = cell_dir(out, variant, seed) / CELL_FILE
+        if f.exists():
+            cells.setdefault(variant, {})[str(seed)] = json.loads(f.read_text())
+        else:
+            missing.append(f"{variant}:{seed}")
+    variants: dict[str, dict[str, Any]] = {}
+    for name, per_seed in cells.items():
+        rates = [c["success_rate"] for c in per_seed.values()]
+        mean, sem = mean_and_sem(rates)
+        variants[name] = {"success_rate": mean, "success_rate_sem": sem, "seeds": [int(s) for s in per_seed],
+                          "per_seed": {s: c["success_rate"] for s, c in per_seed.items()},
+                          "train_s": sum(c["train_s"] for c in per_seed.values()),
+                          "eval_s": sum(c["eval_s"] for c in per_seed.values())}
+    comparison = oracle_comparison(variants)
+    for name, d in comparison["delta_to_oracle"].items():
+        variants[name]["delta_to_oracle"], variants[name]["delta_to_oracle_sem"] = d["delta"], d["delta_sem"]
+    results = {"settings": settings.to_dict(), "eval_seeds": [settings.eval_seeds()[0], settings.eval_seeds()[-1]],
+               "variants": variants, "oracle_frame": comparison["oracle"], "worst_frame": comparison["worst"],
+               "worst_minus_oracle": comparison["worst_minus_oracle"], "missing_cells": missing, "cells": cells}
+    _write_json(out / RESULTS_FILE, results)
+    (out / TABLE_FILE).write_text(format_table(results) + "\n")
+    if variants:
+        bar_chart(results, out / CHART_FILE)
+    return results
+
+
+def _points(fraction: float, signed: bool = False) -> str:
+    return f"{100 * fraction:+.1f}" if signed else f"{100 * fraction:.1f}"
+
+
+def format_table(results: dict[str, Any]) -> str:
+    """The Markdown table of the paper's Tables 1–3: success (%) mean ± SE over seeds and the
+    difference to the oracle frame in points ± SE."""
+    s = results["settings"]
+    oracle, worst = results["oracle_frame"], results["worst_frame"]
+    lines = [f"**{s['task']}**: closed-loop success (%), mean ± standard error over training seeds of the mean over "
+             f"the last {s['last_k']} checkpoints × {s['episodes']} held-out episodes ({s['steps']} steps, "
+             f"preset {s['preset']}). Δ oracle: difference to the oracle frame "
+             f"({oracle or 'none: no dp_<frame> variant ran'}, the best single-frame DP chosen after the fact), "
+             "points ± standard error.", "",
+             "| variant | success (%) | Δ oracle (points) | seeds | per seed (%) |", "| --- | --- | --- | --- | --- |"]
+    for name, v in results["variants"].items():
+        success = format_mean_sem(100 * v["success_rate"], 100 * v["success_rate_sem"], 1)
+        if name == oracle:
+            delta = "oracle"
+        elif "delta_to_oracle" in v:
+            delta = f"{_points(v['delta_to_oracle'], signed=True)} ± {_points(v['delta_to_oracle_sem'])}"
+        else:
+            delta = "–"
+        per_seed = ", ".join(f"{_points(r)} (seed {k})" for k, r in v["per_seed"].items())
+        lines.append(f"| {name} | {success} | {delta} | {len(v['seeds'])} | {per_seed} |")
+    if worst is not None and worst != oracle:
+        lines.append("")
+        lines.append(f"Worst frame: {worst} ({_points(results['worst_minus_oracle'], signed=True)} points "
+                     "from the oracle).")
+    if results["missing_cells"]:
+        lines.append("")
+        lines.append(f"Not finished yet: {', '.join(results['missing_cells'])}.")
+    return "\n".join(lines)
+
+
+def bar_chart(results: dict[str, Any], path: Path) -> None:
+    """Success (%) per variant ± SE over seeds; the oracle frame green, a dashed line at its mean."""
+    names = list(results["variants"])
+    fig, (ax,) = new_figure(1, max(6.0, 0.7 * len(names) + 2))
+    values = [100 * results["variants"][n]["success_rate"] for n in names]
+    errors = [100 * results["variants"][n]["success_rate_sem"] for n in names]
+    oracle = results["oracle_frame"]
+    bar_panel(ax, names, values, errors, "success (%)", highlight=(oracle,) if oracle else ())
+    if oracle is not None:
+        ax.axhline(100 * results["variants"][oracle]["success_rate"], color="#3a7", linestyle="--", linewidth=1)
+    ax.set_ylim(0, 105)
+    s = results["settings"]
+    save_figure(fig, path, f"{s['task']}: closed-loop success (mean ± SE over seeds {s['seeds']})\n"
+                           f"last {s['last_k']} checkpoints × {s['episodes']} held-out episodes, {s['steps']} steps")

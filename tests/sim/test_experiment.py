@@ -1,0 +1,188 @@
+"""`mof experiment`: variants trained on the same demonstrations, their last checkpoints rolled out
+on held-out seeds; results.json, the Markdown table and the bar chart; resuming skips finished
+work; the oracle frame is the best single-frame DP.
+
+The end-to-end test is the command at its smallest (tiny model, 6 steps, 2 demonstrations, two
+1-s episodes per checkpoint): it checks what is written and what a second run does not redo, not
+success rates (a 6-step policy succeeds at nothing).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import pytest
+
+from mof_core.cli import main
+from mof_core.experiments.closed_loop import (
+    CELL_FILE,
+    MAIN_JOB_OVERRIDES,
+    SETTINGS_FILE,
+    ExperimentSettings,
+    cell_dir,
+    format_table,
+    merge,
+    oracle_comparison,
+    parse_cell,
+)
+from sim_bridge.tasks import EVAL_SEEDS
+
+TINY = ["--preset", "tiny", "--set", "policy.horizon=8", "--set", "policy.n_action_steps=4",
+        "--set", "policy.scheduler.num_train_timesteps=20", "--set", "policy.scheduler.num_inference_steps=4",
+        "--set", "train.batch_size=8", "--set", "train.warmup_steps=1"]  # fmt: skip
+VARIANTS = ["mof_ensemble", "dp_left"]
+
+
+def _command(out: Path, *extra: str) -> list[str]:
+    return ["experiment", "--task", "lift_tray", "--variants", *VARIANTS, "--seeds", "0", "--steps", "6",
+            "--checkpoint-every", "3", "--last-k", "2", "--episodes", "2", "--episode-time", "1.0",
+            "--demo-episodes", "2", *TINY, "--out", str(out), "--no-progress", *extra]  # fmt: skip
+
+
+def _mtimes(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_experiment_writes_results_table_chart_and_resumes(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "exp"
+    assert main(_command(out, "--json")) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    results = json.loads((out / "results.json").read_text())
+    assert printed == results
+    assert list(results["variants"]) == VARIANTS and results["missing_cells"] == []
+    s = results["settings"]
+    assert (s["task"], s["steps"], s["last_k"], s["episodes"], s["preset"], s["seeds"]) == ("lift_tray", 6, 2, 2, "tiny", [0])
+    assert s["overrides"][: len(MAIN_JOB_OVERRIDES)] == list(MAIN_JOB_OVERRIDES)  # the main job's, then ours
+    assert results["eval_seeds"] == [EVAL_SEEDS.start, EVAL_SEEDS.start + 1]
+    assert results["oracle_frame"] == "dp_left" and results["worst_frame"] == "dp_left"  # the only single-frame DP
+    data = set()
+    for name in VARIANTS:
+        v = results["variants"][name]
+        cell = results["cells"][name]["0"]
+        assert v["seeds"] == [0] and v["per_seed"] == {"0": cell["success_rate"]} and v["success_rate_sem"] == 0.0
+        assert math.isclose(v["delta_to_oracle"], v["success_rate"] - results["variants"]["dp_left"]["success_rate"])
+        # the last 2 checkpoints (of 3, 6), each on the same two held-out seeds; the cell's rate is their mean
+        assert [r["step"] for r in cell["per_checkpoint"]] == [3, 6] and cell["train"]["trained_steps"] == 6
+        rates = []
+        for row in cell["per_checkpoint"]:
+            saved = json.loads((cell_dir(out, name, 0) / "eval" / f"step_{row['step']:07d}.json").read_text())
+            assert [e["seed"] for e in saved["per_episode"]] == results["eval_seeds"]
+            assert saved["successes"] == sum(e["success"] for e in saved["per_episode"]) == row["successes"]
+            assert all(e["mean_latency_s"] == 0.25 for e in saved["per_episode"])  # the fixed latency
+            rates.append(row["success_rate"])
+        assert math.isclose(cell["success_rate"], sum(rates) / len(rates))
+        # what it trained: PRESET:VARIANT with the task's objects, the overrides and the settings' steps
+        ckpt = json.loads((cell_dir(out, name, 0) / "checkpoints" / "step_0000006" / "config.json").read_text())
+        run = ckpt["run"]
+        assert run["name"] == f"tiny:{name}" and run["policy"]["objects"] == ["tray"]
+        assert run["policy"]["horizon"] == 8 and run["policy"]["scheduler"]["num_inference_steps"] == 4
+        assert (run["train"]["steps"], run["train"]["seed"], run["train"]["batch_size"]) == (6, 0, 8)
+        data.add(ckpt["extra"]["data"])
+    assert data == {str((out / "demos").resolve())}  # one store for every variant
+    assert json.loads((out / "demos.json").read_text())["episodes"] == 2
+    table = (out / "results.md").read_text()
+    rows = {line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ")}
+    assert set(VARIANTS) <= set(rows) and all("±" in rows[n] for n in VARIANTS) and "oracle" in rows["dp_left"]
+    png = (out / "results.png").read_bytes()
+    assert png.startswith(b"\x89PNG") and len(png) > 1000
+
+    # a second run: nothing is trained, evaluated or generated again
+    before = _mtimes(out / "cells") | {"demos.json": (out / "demos.json").stat().st_mtime_ns}
+    assert main(_command(out)) == 0
+    assert "| dp_left |" in capsys.readouterr().out
+    assert _mtimes(out / "cells") | {"demos.json": (out / "demos.json").stat().st_mtime_ns} == before
+
+    # an interrupted cell: training resumes from its latest checkpoint, only the missing checkpoint is evaluated
+    from mof_core.train.checkpoint import point_latest
+
+    left = cell_dir(out, "dp_left", 0)
+    for path in (left / CELL_FILE, left / "eval" / "step_0000006.json"):
+        path.unlink()
+    import shutil
+
+    shutil.rmtree(left / "checkpoints" / "step_0000006")
+    point_latest(left, left / "checkpoints" / "step_0000003")
+    before = _mtimes(out / "cells")
+    assert main(_command(out)) == 0
+    after = _mtimes(out / "cells")
+    # the resumed run rewrites its run_config.json and appends to metrics.jsonl; nothing else changes
+    kept = [k for k in before if k not in ("dp_left/seed_0/metrics.jsonl", "dp_left/seed_0/run_config.json")]
+    assert len(kept) == len(before) - 2
+    assert all(after[k] == before[k] for k in kept), "finished work was redone"
+    assert json.loads((left / CELL_FILE).read_text())["train"]["trained_steps"] == 3
+    assert (left / "eval" / "step_0000006.json").exists()
+    capsys.readouterr()
+
+    # other settings in the same directory are refused, and nothing is written
+    settings_before = (out / SETTINGS_FILE).read_text()
+    assert main([*_command(out)[:9], "9", *_command(out)[10:]]) == 2  # --steps 9
+    assert "settings differ" in capsys.readouterr().err
+    assert (out / SETTINGS_FILE).read_text() == settings_before
+    assert main(["experiment", "--merge", "--out", str(tmp_path / "nothing")]) == 2
+
+
+def test_oracle_is_the_best_single_frame_dp_and_deltas_carry_both_errors() -> None:
+    variants = {  # synthetic per-variant means ± SE over seeds
+        "mof_moe": (0.75, 0.03), "dp_base": (0.40, 0.05), "dp_left": (0.70, 0.02), "dp_right": (0.50, 0.04),
+        "moe_dp": (0.90, 0.01),  # MoE in the conditioning pathway: not a single-frame DP
+        "dp_left+no_aux": (0.95, 0.01),  # not a plain dp_<frame> either
+    }
+    res = oracle_comparison({k: {"success_rate": m, "success_rate_sem": e} for k, (m, e) in variants.items()})
+    assert res["oracle"] == "dp_left" and res["worst"] == "dp_base"
+    assert math.isclose(res["worst_minus_oracle"], -0.30)
+    moe = res["delta_to_oracle"]["mof_moe"]
+    assert math.isclose(moe["delta"], 0.05) and math.isclose(moe["delta_sem"], math.hypot(0.03, 0.02))
+    assert res["delta_to_oracle"]["dp_left"] == {"delta": 0.0, "delta_sem": 0.0}
+    assert math.isclose(res["delta_to_oracle"]["moe_dp"]["delta"], 0.20)
+    none = oracle_comparison({"mof_moe": {"success_rate": 0.5, "success_rate_sem": 0.1}})
+    assert none["oracle"] is None and none["delta_to_oracle"] == {}
+
+
+def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
+    settings = ExperimentSettings(task="lift_tray", variants=("dp_base", "dp_left", "mof_moe"), seeds=(0, 1, 2),
+                                  preset="tiny")
+    (tmp_path / SETTINGS_FILE).write_text(json.dumps(settings.to_dict()))
+    rates = {"dp_base": [0.2, 0.3, 0.4], "dp_left": [0.6, 0.7, 0.8], "mof_moe": [0.7, 0.9]}  # mof_moe:2 unfinished
+    for name, per_seed in rates.items():
+        for seed, rate in enumerate(per_seed):
+            d = cell_dir(tmp_path, name, seed)
+            d.mkdir(parents=True)
+            (d / CELL_FILE).write_text(json.dumps({"variant": name, "seed": seed, "success_rate": rate,
+                                                   "train_s": 1.0, "eval_s": 2.0}))  # fmt: skip
+    results = merge(tmp_path)
+    left = results["variants"]["dp_left"]
+    assert math.isclose(left["success_rate"], 0.7) and math.isclose(left["success_rate_sem"], 0.1 / math.sqrt(3))
+    moe = results["variants"]["mof_moe"]
+    assert moe["seeds"] == [0, 1] and math.isclose(moe["success_rate"], 0.8)
+    assert math.isclose(moe["delta_to_oracle"], 0.1)
+    # SE of mof_moe: sample std 0.1·√2 over 2 seeds, / √2 = 0.1
+    assert math.isclose(moe["delta_to_oracle_sem"], math.hypot(0.1, 0.1 / math.sqrt(3)))
+    assert results["oracle_frame"] == "dp_left" and results["missing_cells"] == ["mof_moe:2"]
+    table = format_table(results)
+    assert "| dp_left | 70.0 ± 5.8 | oracle | 3 |" in table and "| mof_moe | 80.0 ± 10.0 | +10.0 ± 11.5 | 2 |" in table
+    assert "Worst frame: dp_base (-40.0 points" in table and "mof_moe:2" in table
+    assert (tmp_path / "results.md").read_text().strip() == table and os.path.getsize(tmp_path / "results.png") > 1000
+
+
+def test_settings_refuse_what_cannot_run() -> None:
+    good = {"task": "lift_tray", "variants": ("dp_left",), "preset": "tiny"}
+    # train() saves every checkpoint_every steps and at the end: 7 steps every 5 save steps 5 and 7
+    ExperimentSettings(**good, steps=7, checkpoint_every=5, last_k=2)
+    with pytest.raises(ValueError, match="save only 2"):
+        ExperimentSettings(**good, steps=7, checkpoint_every=5, last_k=3)
+    with pytest.raises(ValueError, match=r"train\.steps is a setting"):
+        ExperimentSettings(**good, overrides=("train.steps=5",))
+    with pytest.raises(ValueError, match="variant 'dp_torso'"):
+        ExperimentSettings(**{**good, "variants": ("dp_torso",)})
+    with pytest.raises(ValueError, match="held-out"):
+        ExperimentSettings(**good, first_eval_seed=5)
+    with pytest.raises(ValueError, match="unknown task"):
+        ExperimentSettings(**{**good, "task": "juggling"})
+    with pytest.raises(ValueError, match="distinct"):
+        ExperimentSettings(**good, seeds=(0, 0))
+    assert parse_cell("mof_ensemble+ortho_proj:2") == ("mof_ensemble+ortho_proj", 2)
+    with pytest.raises(ValueError, match="VARIANT:SEED"):
+        parse_cell("mof_moe")
