@@ -58,9 +58,9 @@ COLOURS = ((0.95, 0.8, 0.1, 1.0), (0.5, 0.5, 0.5, 1.0), (0.2, 0.4, 0.9, 1.0), (0
 COLOUR_PAIRS = ((0, 1), (0, 2), (1, 2))
 #: Pour configuration in the base frame: the right mug's bottom centre, and the left mug's.
 POUR_RIGHT = np.array([0.56, -0.06, 1.00])
-#: (The left mug 14 cm below the right one's bottom: 2 cm lower than first tried, which keeps the
-#: left forearm further below the tipped right mug.)
-POUR_LEFT = np.array([0.50, -0.06, 0.86])
+#: (The left mug 16 cm below the right one's bottom: 4 cm lower than first tried, which keeps the
+#: left forearm further below the tipped right mug; at 0.86 m 2 of 30 demos peaked at 61-62 N.)
+POUR_LEFT = np.array([0.50, -0.06, 0.84])
 #: Tip of the right mug about its back rim. Tipped further (135°; 120° on some seeds), its body
 #: swings back over the left forearm (link_left_arm_5), which holds the left mug's handle just
 #: behind it, and presses on it with 55-120 N; at 115° the cube still slides out (from ~105°).
