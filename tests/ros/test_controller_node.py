@@ -17,74 +17,122 @@ from tests.ros.rosutil import RosProbe, executable, processes, read_logs, wait_f
 
 pytestmark = pytest.mark.ros
 
+CONTROLLER_CMD = ["--ros-args", "--params-file", "config/controller.yaml", "-p", "use_sim_time:=true"]
+
+
+class SensorBench:
+    """The robot's side of controller_node's topics, on a sim clock this test owns: each `tick`
+    advances /clock by 10 ms and publishes joint states (unless ``joints_live`` is off), odometry
+    and both wrenches stamped at it; /wbc/status and /wbc/joint_command are collected."""
+
+    def __init__(self, probe: RosProbe, logs: Any, t0: float) -> None:
+        from geometry_msgs.msg import WrenchStamped
+        from mof_msgs.msg import ActionChunk, ControllerStatus
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import QoSProfile
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import JointState
+
+        from tests.control.helpers import home_positions
+
+        self.node, self.executor, self.logs = probe.node, probe.executor, logs
+        qos = QoSProfile(depth=10)
+        self.pub = {
+            "clock": self.node.create_publisher(Clock, "/clock", qos),
+            "joints": self.node.create_publisher(JointState, "/joint_states", qos),
+            "odom": self.node.create_publisher(Odometry, "/odom", qos),
+            "left": self.node.create_publisher(WrenchStamped, "/left_ee/wrench", qos),
+            "right": self.node.create_publisher(WrenchStamped, "/right_ee/wrench", qos),
+            "chunk": self.node.create_publisher(ActionChunk, "/mof/action_chunk", qos),
+        }
+        self.status: list[Any] = []
+        self.commands: list[Any] = []
+        self.node.create_subscription(ControllerStatus, "/wbc/status", self.status.append, qos)
+        self.node.create_subscription(JointState, "/wbc/joint_command", self.commands.append, qos)
+        self.t = t0
+        self.joints = home_positions()
+        self.joints_live = True
+        self.right_force = np.zeros(3)
+
+    @property
+    def ns(self) -> int:
+        return round(self.t * 1e9)
+
+    def tick(self, n: int = 1) -> None:
+        """Advance sim time by n × 10 ms, publishing the sensors at each step."""
+        from rosgraph_msgs.msg import Clock
+
+        from mof_ros import messages
+        from tests.control.helpers import STATE_JOINTS
+
+        for _ in range(n):
+            self.t += 0.01
+            clock = Clock()
+            clock.clock = messages.ns_to_stamp(self.ns)
+            self.pub["clock"].publish(clock)
+            if self.joints_live:
+                self.pub["joints"].publish(
+                    messages.joint_state_to_msg(STATE_JOINTS, self.joints, None, self.ns)
+                )
+            self.pub["odom"].publish(messages.odometry_to_msg(np.eye(4), np.zeros(3), np.zeros(3), self.ns))
+            self.pub["left"].publish(messages.wrench_to_msg(np.zeros(3), np.zeros(3), self.ns, "left_ee"))
+            self.pub["right"].publish(
+                messages.wrench_to_msg(self.right_force, np.zeros(3), self.ns, "right_ee")
+            )
+            end = time.monotonic() + 0.01
+            while time.monotonic() < end:
+                self.executor.spin_once(timeout_sec=0.002)
+
+    def wait_for(self, mode: str, reason: str = "", seconds: float = 30.0) -> Any:
+        """Tick until the latest status is in ``mode`` with ``reason`` in its reason. On a loaded
+        machine a message can reach the node late, so another input's timeout may be the first
+        reason it gives (a CI run saw "odometry is 0.210 s old" before "joint states are ..."):
+        the property is the reason it settles on, not the first one."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.tick()
+            if self.status and self.status[-1].mode == mode and reason in self.status[-1].reason:
+                return self.status[-1]
+        last = self.status[-1] if self.status else None
+        raise AssertionError(f"no {mode!r} status with {reason!r}; last: {last}\n{read_logs(self.logs)}")
+
+    def home_chunk(self, drift_x_per_step: float = 0.0) -> Any:
+        """An ActionChunk from the home hand poses (drifting in x by ``drift_x_per_step``), grippers 0.5."""
+        from mof_core.action_space import ActionLayout
+        from mof_ros import messages
+        from tests.control.helpers import ee_poses, pinocchio_model
+
+        layout = ActionLayout.bimanual()
+        left, right = ee_poses(pinocchio_model(), self.joints)
+        actions = np.zeros((16, layout.dim))
+        for side, T in (("left", left), ("right", right)):
+            arm = layout.arm(side)
+            actions[:, arm.position] = T[:3, 3] + np.outer(np.arange(16) * drift_x_per_step, [1.0, 0.0, 0.0])
+            actions[:, arm.rot_col1], actions[:, arm.rot_col2] = T[:3, 0], T[:3, 1]
+            actions[:, arm.gripper.start] = 0.5
+        return messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, self.ns)
+
 
 def test_controller_node_modes_guard_and_sim_time(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from geometry_msgs.msg import WrenchStamped
-    from mof_msgs.msg import ActionChunk, ControllerStatus
-    from nav_msgs.msg import Odometry
+    from mof_msgs.msg import ActionChunk
     from rclpy.parameter_client import AsyncParameterClient
-    from rclpy.qos import QoSProfile
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
     from std_srvs.srv import Trigger
 
     from mof_core import robot_model as rm
     from mof_core.action_space import ActionLayout
     from mof_core.control.config import DEFAULT_YAML, ControllerConfig
     from mof_ros import messages
-    from tests.control.helpers import STATE_JOINTS, ee_poses, home_positions, pinocchio_model
 
-    cmd = [executable("controller_node"), "--ros-args", "--params-file", "config/controller.yaml", "-p", "use_sim_time:=true"]
     logs = tmp_path / "logs"
-    with processes(cmd, env=ros_env, log_dir=logs):
+    with processes([executable("controller_node"), *CONTROLLER_CMD], env=ros_env, log_dir=logs):
         wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)
         with RosProbe(ros_domain_id, "controller_probe") as probe:
-            node, executor = probe.node, probe.executor
-            qos = QoSProfile(depth=10)
-            pub = {
-                "clock": node.create_publisher(Clock, "/clock", qos),
-                "joints": node.create_publisher(JointState, "/joint_states", qos),
-                "odom": node.create_publisher(Odometry, "/odom", qos),
-                "left": node.create_publisher(WrenchStamped, "/left_ee/wrench", qos),
-                "right": node.create_publisher(WrenchStamped, "/right_ee/wrench", qos),
-                "chunk": node.create_publisher(ActionChunk, "/mof/action_chunk", qos),
-            }
-            status: list[ControllerStatus] = []
-            commands: list[JointState] = []
-            node.create_subscription(ControllerStatus, "/wbc/status", status.append, qos)
-            node.create_subscription(JointState, "/wbc/joint_command", commands.append, qos)
+            bench = SensorBench(probe, logs, t0=100.0)
+            node, executor, status, commands = probe.node, probe.executor, bench.status, bench.commands
             reset = node.create_client(Trigger, "/wbc/reset_guard")
-            state: dict[str, Any] = {"t": 100.0, "joints": True, "right_force": np.zeros(3)}
-            joints = home_positions()
 
-            def tick(n: int = 1) -> None:
-                """Advance sim time by n × 10 ms, publishing the sensors at each step."""
-                for _ in range(n):
-                    state["t"] += 0.01
-                    ns = round(state["t"] * 1e9)
-                    clock = Clock()
-                    clock.clock = messages.ns_to_stamp(ns)
-                    pub["clock"].publish(clock)
-                    if state["joints"]:
-                        pub["joints"].publish(messages.joint_state_to_msg(STATE_JOINTS, joints, None, ns))
-                    pub["odom"].publish(messages.odometry_to_msg(np.eye(4), np.zeros(3), np.zeros(3), ns))
-                    pub["left"].publish(messages.wrench_to_msg(np.zeros(3), np.zeros(3), ns, "left_ee"))
-                    pub["right"].publish(messages.wrench_to_msg(state["right_force"], np.zeros(3), ns, "right_ee"))
-                    end = time.monotonic() + 0.01
-                    while time.monotonic() < end:
-                        executor.spin_once(timeout_sec=0.002)
-
-            def wait_for(mode: str, seconds: float = 15.0) -> ControllerStatus:
-                deadline = time.monotonic() + seconds
-                while time.monotonic() < deadline:
-                    tick()
-                    if status and status[-1].mode == mode:
-                        return status[-1]
-                last = status[-1] if status else None
-                raise AssertionError(f"no {mode!r} status; last: {last}\n{read_logs(logs)}")
-
-            idle = wait_for("idle", 30.0)
-            assert "no action chunk" in idle.reason and idle.chunk_age == -1.0
+            idle = bench.wait_for("idle", "no action chunk")
+            assert idle.chunk_age == -1.0
             # Every field of ControllerConfig is a parameter of the node, with the YAML's value.
             params = AsyncParameterClient(node, "controller_node")
             assert params.wait_for_services(timeout_sec=10.0)
@@ -98,78 +146,68 @@ def test_controller_node_modes_guard_and_sim_time(ros_env, ros_domain_id, tmp_pa
             values = future.result().values
             assert values[0].double_value == 120.0
             assert list(values[1].double_array_value) == [300.0, 300.0, 300.0]
-            tick(10)
+            bench.tick(10)
             assert not commands  # no gripper command to hold before the first chunk: nothing sent
             # The node runs on the sim clock this test publishes (t = 100 s), not on wall time.
             stamp = idle.header.stamp.sec + idle.header.stamp.nanosec * 1e-9
-            assert 100.0 < stamp <= state["t"] + 1e-6
+            assert 100.0 < stamp <= bench.t + 1e-6
 
-            layout = ActionLayout.bimanual()
-            left, right = ee_poses(pinocchio_model(), joints)
-            actions = np.zeros((16, layout.dim))
-            for side, T in (("left", left), ("right", right)):
-                arm = layout.arm(side)
-                actions[:, arm.position] = T[:3, 3] + np.outer(np.arange(16) * 0.004, [1.0, 0.0, 0.0])
-                actions[:, arm.rot_col1], actions[:, arm.rot_col2] = T[:3, 0], T[:3, 1]
-                actions[:, arm.gripper.start] = 0.5
-            chunk = messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, round(state["t"] * 1e9))
-            pub["chunk"].publish(chunk)
-            tracking = wait_for("tracking")
+            bench.pub["chunk"].publish(bench.home_chunk(drift_x_per_step=0.004))
+            tracking = bench.wait_for("tracking")
             assert tracking.reason == "" and 0.0 <= tracking.chunk_age < 5.0
-            tick(20)
+            bench.tick(20)
             last = commands[-1]
             assert list(last.name) == list(rm.COMMAND_JOINTS)
             assert len(last.velocity) == len(last.position) == len(rm.COMMAND_JOINTS)
             assert max(abs(v) for v in last.velocity) > 1e-4  # the hands are moving
             assert last.position[-2:] == pytest.approx([0.5, 0.5], abs=1e-3)
 
-            state["right_force"] = np.array([0.0, 0.0, 130.0])
-            latched = wait_for("latched")
+            bench.right_force = np.array([0.0, 0.0, 130.0])
+            latched = bench.wait_for("latched")
             assert latched.guard_latched and latched.guard_side == "right"
             assert latched.guard_wrench.force.z == pytest.approx(130.0)
-            state["right_force"] = np.zeros(3)
-            tick(20)
+            bench.right_force = np.zeros(3)
+            bench.tick(20)
             assert status[-1].mode == "latched" and not any(commands[-1].velocity)
             assert reset.wait_for_service(timeout_sec=10.0)
             future = reset.call_async(Trigger.Request())
             deadline = time.monotonic() + 10.0
             while not future.done() and time.monotonic() < deadline:
-                tick()
+                bench.tick()
             assert future.done() and future.result().success
-            wait_for("tracking")
+            bench.wait_for("tracking")
 
+            layout = ActionLayout.bimanual()
             bad = ActionChunk()
-            bad.header.stamp = messages.ns_to_stamp(round(state["t"] * 1e9))
+            bad.header.stamp = messages.ns_to_stamp(bench.ns)
             bad.header.frame_id = "base"
             bad.dt, bad.horizon, bad.action_dim = 0.2, 16, layout.dim
             bad.channel_names = list(layout.channel_names)
             bad.actions = [float("nan")] * (16 * layout.dim)
-            pub["chunk"].publish(bad)
-            holding = wait_for("holding")
-            assert "chunk refused" in holding.reason and "non-finite" in holding.reason
-            tick(5)
+            bench.pub["chunk"].publish(bad)
+            bench.wait_for("holding", "non-finite")
+            assert "chunk refused" in status[-1].reason
+            bench.tick(5)
             assert not any(commands[-1].velocity)
 
             # A valid chunk clears it; then stale joint states hold again.
-            chunk = messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, round(state["t"] * 1e9))
-            pub["chunk"].publish(chunk)
-            wait_for("tracking")
-            state["joints"] = False
-            holding = wait_for("holding")
-            assert "joint states are" in holding.reason
+            bench.pub["chunk"].publish(bench.home_chunk(drift_x_per_step=0.004))
+            bench.wait_for("tracking")
+            bench.joints_live = False
+            bench.wait_for("holding", "joint states are")
 
             # A simulator reset rewinds /clock: the node forgets its histories, goes idle, sends
             # no command until a new chunk arrives, and tracks the new episode's chunks.
-            state["joints"] = True
-            state["t"] = 10.0
-            idle = wait_for("idle")
+            bench.joints_live = True
+            bench.t = 10.0
+            idle = bench.wait_for("idle")
             assert 10.0 < idle.header.stamp.sec + idle.header.stamp.nanosec * 1e-9 < 20.0
             assert any("clock jumped back" in s.reason for s in status[-50:])
             sent = len(commands)
-            tick(10)
+            bench.tick(10)
             assert len(commands) == sent
-            pub["chunk"].publish(messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, round(state["t"] * 1e9)))
-            wait_for("tracking")
+            bench.pub["chunk"].publish(bench.home_chunk(drift_x_per_step=0.004))
+            bench.wait_for("tracking")
     assert "Traceback" not in read_logs(logs)
 
 
@@ -192,88 +230,35 @@ def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros
     takes a few hundred ms of the machine before any callback runs."""
     import array
 
-    from geometry_msgs.msg import WrenchStamped
-    from mof_msgs.msg import ActionChunk, ControllerStatus
-    from nav_msgs.msg import Odometry
-    from rclpy.qos import QoSProfile
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
+    from mof_msgs.msg import ActionChunk
 
     from mof_core.action_space import ActionLayout
     from mof_ros import messages
-    from tests.control.helpers import STATE_JOINTS, ee_poses, home_positions, pinocchio_model
 
-    cmd = [executable("controller_node"), "--ros-args", "--params-file", "config/controller.yaml", "-p", "use_sim_time:=true"]
     logs = tmp_path / "logs"
-    with processes(cmd, env=ros_env, log_dir=logs):
+    with processes([executable("controller_node"), *CONTROLLER_CMD], env=ros_env, log_dir=logs):
         wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)
         with RosProbe(ros_domain_id, "controller_probe") as probe:
-            node, executor = probe.node, probe.executor
-            qos = QoSProfile(depth=10)
-            pub = {
-                "clock": node.create_publisher(Clock, "/clock", qos),
-                "joints": node.create_publisher(JointState, "/joint_states", qos),
-                "odom": node.create_publisher(Odometry, "/odom", qos),
-                "left": node.create_publisher(WrenchStamped, "/left_ee/wrench", qos),
-                "right": node.create_publisher(WrenchStamped, "/right_ee/wrench", qos),
-                "chunk": node.create_publisher(ActionChunk, "/mof/action_chunk", qos),
-            }
-            status: list[ControllerStatus] = []
-            stamps: list[float] = []
-            node.create_subscription(ControllerStatus, "/wbc/status", status.append, qos)
-            node.create_subscription(
-                JointState, "/wbc/joint_command",
-                lambda m: stamps.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9), qos,
-            )  # fmt: skip
-            joints = home_positions()
-            t = [200.0]
-
-            def tick() -> None:
-                t[0] += 0.01
-                ns = round(t[0] * 1e9)
-                clock = Clock()
-                clock.clock = messages.ns_to_stamp(ns)
-                pub["clock"].publish(clock)
-                pub["joints"].publish(messages.joint_state_to_msg(STATE_JOINTS, joints, None, ns))
-                pub["odom"].publish(messages.odometry_to_msg(np.eye(4), np.zeros(3), np.zeros(3), ns))
-                pub["left"].publish(messages.wrench_to_msg(np.zeros(3), np.zeros(3), ns, "left_ee"))
-                pub["right"].publish(messages.wrench_to_msg(np.zeros(3), np.zeros(3), ns, "right_ee"))
-                end = time.monotonic() + 0.01
-                while time.monotonic() < end:
-                    executor.spin_once(timeout_sec=0.002)
-
-            def wait_for(mode: str, seconds: float = 30.0) -> ControllerStatus:
-                deadline = time.monotonic() + seconds
-                while time.monotonic() < deadline:
-                    tick()
-                    if status and status[-1].mode == mode:
-                        return status[-1]
-                raise AssertionError(f"no {mode!r} status; last: {status[-1] if status else None}\n{read_logs(logs)}")
-
-            wait_for("idle")
+            bench = SensorBench(probe, logs, t0=200.0)
+            status, tick = bench.status, bench.tick
+            bench.wait_for("idle")
             layout = ActionLayout.bimanual()
-            left, right = ee_poses(pinocchio_model(), joints)
-            actions = np.zeros((16, layout.dim))
-            for side, T in (("left", left), ("right", right)):
-                arm = layout.arm(side)
-                actions[:, arm.position] = T[:3, 3]
-                actions[:, arm.rot_col1], actions[:, arm.rot_col2] = T[:3, 0], T[:3, 1]
-            pub["chunk"].publish(messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, round(t[0] * 1e9)))
-            wait_for("tracking")
+            bench.pub["chunk"].publish(bench.home_chunk())
+            bench.wait_for("tracking")
 
             def window_after(start: float) -> tuple[float, int]:
                 """(largest gap, count) of the command stamps in (start, now], the gaps from start
                 and to now included (a node still stalled at the end has a gap there)."""
-                window = [s for s in stamps if start < s <= t[0] + 1e-6]
-                return float(np.diff([start, *window, t[0]]).max()), len(window)
+                stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in bench.commands]
+                window = [s for s in stamps if start < s <= bench.t + 1e-6]
+                return float(np.diff([start, *window, bench.t]).max()), len(window)
 
-            start = t[0]
-            for _ in range(100):
-                tick()
+            start = bench.t
+            tick(100)
             base_gap, base_count = window_after(start)
 
             huge = ActionChunk()
-            huge.header.stamp = messages.ns_to_stamp(round(t[0] * 1e9))
+            huge.header.stamp = messages.ns_to_stamp(bench.ns)
             huge.header.frame_id = "base"
             huge.dt, huge.action_dim = 0.2, layout.dim
             huge.horizon = 10_000_000 // layout.dim  # consistent sizes, 40 MB of float32
@@ -283,10 +268,9 @@ def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros
             values = array.array("f")
             values.frombytes(np.zeros(huge.horizon * layout.dim, dtype=np.float32).tobytes())
             huge.actions = values
-            pub["chunk"].publish(huge)
-            start = t[0]
-            for _ in range(100):
-                tick()
+            bench.pub["chunk"].publish(huge)
+            start = bench.t
+            tick(100)
             gap, count = window_after(start)
             figures = f"largest command gap {gap:.3f} s ({base_gap:.3f} s before), {count} commands ({base_count} before)"
             assert gap <= base_gap + 0.5 + 1e-6, figures
