@@ -9,9 +9,10 @@ config can be read without importing torch and diffusers.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
-BETA_SCHEDULES = ("squaredcos_cap_v2", "linear", "scaled_linear")
+BetaSchedule = Literal["squaredcos_cap_v2", "linear", "scaled_linear"]
+BETA_SCHEDULES: tuple[BetaSchedule, ...] = get_args(BetaSchedule)
 
 
 def _positive_int(name: str, v: Any) -> int:
@@ -26,8 +27,9 @@ class SchedulerConfig:
 
     num_train_timesteps: int = 50
     num_inference_steps: int = 16
-    beta_schedule: str = "squaredcos_cap_v2"
-    prediction_type: str = "epsilon"
+    beta_schedule: BetaSchedule = "squaredcos_cap_v2"
+    #: MoF fuses noise predictions: epsilon is the only choice
+    prediction_type: Literal["epsilon"] = "epsilon"
     clip_sample: bool = True
 
     def __post_init__(self) -> None:

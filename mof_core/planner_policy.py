@@ -11,9 +11,10 @@ observation step, unbatched: ``ee_left``, ``ee_right`` (4, 4) in the base frame,
 planner's chunks go through the same observation history, staleness rules, replanning and
 ActionChunk as a learned policy's. Its chunks have mode ``"scripted"`` and no router weights.
 
-The planner keeps an episode state (its plan cursor). `reset_episode` (called by
-`PolicyRunner.reset`) resets it, and so does a clock that goes back (a simulator reset rewinds
-sim time): a plan cursor from the previous episode must not steer the next one.
+The planner keeps an episode state (its plan cursor). `reset_episode` resets it (called by
+`PolicyRunner.plan` at the first plan after a `PolicyRunner.reset` or a clock rewind, on the
+planning thread), and so does a clock that goes back (a simulator reset rewinds sim time): a plan
+cursor from the previous episode must not steer the next one.
 """
 
 from __future__ import annotations

@@ -16,6 +16,13 @@ clock jumped back (a sim reset rewinds sim time): a chunk is due at once. `reset
 episode: the history is cleared and a chunk planned from older observations is dropped (an epoch
 counter tells `plan`'s result from before and after).
 
+A policy with an episode state of its own (a planner's plan cursor: ``reset_episode``) is reset
+by `plan`, on the planning thread, at the first plan of a new epoch (after `reset` or a rewind),
+never by `reset` itself: `reset` runs on the node's executor while a plan may be running on the
+worker, and a planner reset in the middle of that plan would restart its cursor from the
+pre-reset observation that plan is using (the new episode's chunks then continue a script
+started before the reset) or leave it half reset.
+
 A clock that jumps back is a new episode too, whether or not anyone calls `reset`: the sim
 rewinds its clock at the reset, and the supervisor's ``/mof/reset`` comes only after it (seconds
 later, on a loaded machine), so a chunk whose inference straddles the rewind, planned from the
@@ -52,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from mof_core.control.chunk import ActionChunkData
 from mof_core.obs_history import (
     ObservationError,
     ObservationHistory,
@@ -115,12 +123,10 @@ class RunnerConfig:
 
 @dataclass(frozen=True)
 class PlannedChunk:
-    """One chunk: ``actions`` (horizon, action_dim) in the base frame at ``stamp_ns``."""
+    """One plan: the chunk (``data``: actions (horizon, action_dim) in the base frame, stamped at
+    the newest observation it used) and what the policy reported with it."""
 
-    stamp_ns: int
-    dt: float
-    actions: np.ndarray
-    channel_names: tuple[str, ...]
+    data: ActionChunkData
     router_per_step: np.ndarray
     expert_names: tuple[str, ...]
     mode: str
@@ -203,6 +209,8 @@ class PolicyRunner:
         self.proprio = proprio or ProprioceptionModel()
         self._lock = threading.Lock()
         self._epoch = 0
+        #: the epoch the policy's episode state belongs to (only `plan`'s thread reads or sets it)
+        self._policy_epoch = 0
         self._last_stamp_ns: int | None = None
         #: the newest clock reading seen by `note_clock` (a smaller one is a rewind)
         self._clock_ns: int | None = None
@@ -271,14 +279,12 @@ class PolicyRunner:
 
     def reset(self) -> None:
         """New episode: forget the history and the last chunk; drop chunks planned before. A
-        policy with its own episode state (a planner's cursor) is told too (``reset_episode``)."""
+        policy with its own episode state (a planner's cursor) is reset by the next `plan`
+        (``reset_episode``, on the planning thread: module doc)."""
         with self._lock:
             self.history.clear()
             self._last_stamp_ns = None
             self._epoch += 1
-        reset_episode = getattr(self.policy, "reset_episode", None)
-        if callable(reset_episode):
-            reset_episode()
 
     def note_clock(self, now_ns: int) -> bool:
         """Record the robot's clock; True when it went back since the last reading (a new epoch).
@@ -343,6 +349,11 @@ class PolicyRunner:
         import torch
 
         window, epoch = self.window(now_ns)
+        if epoch != self._policy_epoch:  # the first plan of a new episode: its planner starts afresh
+            reset_episode = getattr(self.policy, "reset_episode", None)
+            if callable(reset_episode):
+                reset_episode()
+            self._policy_epoch = epoch
         obs = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.observation(window).items()}
         start = time.perf_counter()
         with torch.no_grad():
@@ -350,7 +361,7 @@ class PolicyRunner:
         latency = time.perf_counter() - start
         actions, per_step, names, mode = self._check_output(out)
         chunk = PlannedChunk(
-            stamp_ns=window.stamp_ns, dt=self.config.action_dt, actions=actions, channel_names=self.channel_names,
+            data=ActionChunkData(window.stamp_ns, self.config.action_dt, actions, self.channel_names),
             router_per_step=per_step, expert_names=names, mode=mode, latency_s=latency, epoch=epoch,
         )
         return chunk
@@ -367,9 +378,9 @@ class PolicyRunner:
                 self._note_clock(int(now_ns))
             if chunk.epoch != self._epoch:
                 return False
-            if now_ns is not None and chunk.stamp_ns > int(now_ns) + round(self.config.future_tolerance * 1e9):
+            if now_ns is not None and chunk.data.stamp_ns > int(now_ns) + round(self.config.future_tolerance * 1e9):
                 return False
-            self._last_stamp_ns = chunk.stamp_ns
+            self._last_stamp_ns = chunk.data.stamp_ns
             return True
 
     def _check_output(self, out: Any) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], str]:

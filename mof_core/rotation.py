@@ -76,49 +76,49 @@ def check_trailing_shape(x: Any, shape: tuple[int, ...], name: str) -> None:
         raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
 
 
-def _cat(xs: list, axis: int):
+def _cat(xs: list[Any], axis: int) -> Any:
     return torch.cat(xs, dim=axis) if is_torch(xs[0]) else np.concatenate(xs, axis=axis)
 
 
-def _stack(xs: list, axis: int):
+def _stack(xs: list[Any], axis: int) -> Any:
     return torch.stack(xs, dim=axis) if is_torch(xs[0]) else np.stack(xs, axis=axis)
 
 
-def _norm(x, keepdims: bool = True):
+def _norm(x: Any, keepdims: bool = True) -> Any:
     if is_torch(x):
         return torch.linalg.vector_norm(x, dim=-1, keepdim=keepdims)
     return np.linalg.norm(x, axis=-1, keepdims=keepdims)
 
 
-def _cross(a, b):
+def _cross(a: Any, b: Any) -> Any:
     return torch.linalg.cross(a, b, dim=-1) if is_torch(a) else np.cross(a, b, axis=-1)
 
 
-def _sqrt(x):
+def _sqrt(x: Any) -> Any:
     return torch.sqrt(x) if is_torch(x) else np.sqrt(x)
 
 
-def _where(c, a, b):
+def _where(c: Any, a: Any, b: Any) -> Any:
     return torch.where(c, a, b) if is_torch(a) else np.where(c, a, b)
 
 
-def _min_value(x) -> float:
+def _min_value(x: Any) -> float:
     if is_torch(x):
         return float(x.detach().min()) if x.numel() else float("inf")
     return float(x.min()) if x.size else float("inf")
 
 
-def _dot(a, b):
+def _dot(a: Any, b: Any) -> Any:
     """Inner product over the last axis, kept as a length-1 axis."""
     return (a * b).sum(-1, keepdim=True) if is_torch(a) else (a * b).sum(-1, keepdims=True)
 
 
-def transpose_last(x):
+def transpose_last(x: Array) -> Array:
     """Swap the last two axes (matrix transpose over any batch dims)."""
     return x.transpose(-1, -2) if is_torch(x) else np.swapaxes(x, -1, -2)
 
 
-def eye_like(x, n: int):
+def eye_like(x: Any, n: int) -> Any:
     if is_torch(x):
         return torch.eye(n, dtype=x.dtype, device=x.device)
     return np.eye(n, dtype=x.dtype)

@@ -44,7 +44,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from mof_core import robot_model
-from mof_core.control.chunk import SUPPORTED_LAYOUTS, ActionChunkData
+from mof_core.control.chunk import SUPPORTED_LAYOUTS, ns_to_seconds
 from mof_core.control.config import NODE_NAME, ControllerConfig
 from mof_core.control.controller import TRACKING, WholeBodyController
 from mof_core.control.gc_policy import OutOfLoopCollector
@@ -52,7 +52,6 @@ from mof_ros import messages
 from mof_ros.parameters import declare_parameters, node_specs
 from mof_ros.runtime import run_node
 
-_NS = 1e-9
 _NUMBERS = re.compile(r"-?\d+(\.\d+)?")
 #: Bytes a serialized chunk may take beyond its float32 actions (header, frame ids, channel names).
 _CHUNK_OVERHEAD_BYTES = 64 * 1024
@@ -98,7 +97,7 @@ class ControllerNode(Node):
         )
 
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * _NS
+        return ns_to_seconds(self.get_clock().now().nanoseconds)
 
     # ---------------------------------------------------------------------------- inputs
     def _refuse_chunk(self, reason: str) -> None:
@@ -131,19 +130,10 @@ class ControllerNode(Node):
             )
             return
         try:
-            data = messages.action_chunk_from_msg(msg)
+            chunk = messages.action_chunk_from_msg(msg)
         except ValueError as exc:
             self._refuse_chunk(str(exc))
             return
-        chunk = ActionChunkData(
-            stamp=data.stamp_ns * _NS,
-            dt=data.dt,
-            horizon=data.horizon,
-            action_dim=data.action_dim,
-            channel_names=data.channel_names,
-            actions=data.actions,
-            frame_id=data.frame_id,
-        )
         with self._lock:
             reason = self.controller.submit_chunk(chunk, self._now())
         if reason:
@@ -157,7 +147,7 @@ class ControllerNode(Node):
                 self.controller.input_fault("joint_states", str(exc))
             return
         with self._lock:
-            self.controller.set_joint_state(data.stamp_ns * _NS, data.names, data.position)
+            self.controller.set_joint_state(ns_to_seconds(data.stamp_ns), data.names, data.position)
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
@@ -167,7 +157,7 @@ class ControllerNode(Node):
                 self.controller.input_fault("odom", str(exc))
             return
         with self._lock:
-            self.controller.set_odom(data.stamp_ns * _NS, data.pose)
+            self.controller.set_odom(ns_to_seconds(data.stamp_ns), data.pose)
 
     def _on_left_wrench(self, msg: WrenchStamped) -> None:
         self._on_wrench("left", msg)
@@ -187,7 +177,7 @@ class ControllerNode(Node):
             if msg.header.frame_id not in (expected, ""):
                 self.controller.input_fault(f"{side}_wrench", f"frame_id {msg.header.frame_id!r}, expected {expected!r}")
                 return
-            self.controller.set_wrench(side, stamp_ns * _NS, wrench[:3], wrench[3:])
+            self.controller.set_wrench(side, ns_to_seconds(stamp_ns), wrench[:3], wrench[3:])
 
     def _on_reset_guard(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         with self._lock:
@@ -203,10 +193,10 @@ class ControllerNode(Node):
         now_msg = self.get_clock().now()
         with self._lock:  # `step` overwrites one output object: read it before releasing
             try:
-                out = self.controller.step(now_msg.nanoseconds * _NS)
+                out = self.controller.step(ns_to_seconds(now_msg.nanoseconds))
             except Exception as exc:  # a bug must not leave the last velocities applied: hold
                 self.get_logger().error(f"controller step failed, holding: {type(exc).__name__}: {exc}")
-                out = self.controller.fail_safe(now_msg.nanoseconds * _NS, f"internal error: {type(exc).__name__}: {exc}")
+                out = self.controller.fail_safe(ns_to_seconds(now_msg.nanoseconds), f"internal error: {type(exc).__name__}: {exc}")
             valid = out.command_valid
             velocity = out.velocity.tolist()
             position = [*out.position.tolist(), *out.gripper.tolist()]

@@ -13,7 +13,8 @@ Conventions:
   (x, y, z, w); the conversion uses Shepperd's method so it is stable for every rotation.
 - An ActionChunk's ``actions`` is ``horizon × action_dim`` row-major float32 (mof_msgs doc):
   action i is due at ``stamp + i·dt``, expressed in ``header.frame_id`` at ``stamp`` (the one
-  frame field, as in every stamped ROS message).
+  frame field, as in every stamped ROS message). Its ROS-free form, and the one validator of
+  chunks, is `mof_core.control.chunk.ActionChunkData`: these functions only map fields.
 - ObjectPoses carries named poses in ``header.frame_id`` ("base" in this stack: the base frame at
   the stamp); quaternions go through `mof_core.rotation` (the project's one conversion).
 - RouterWeights ``weights`` is the late-phase mean of ``per_step`` (steps × experts, row-major)
@@ -34,6 +35,7 @@ from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
 
 from mof_core import rotation
 from mof_core.analysis.router_plot import LATE_PHASE_STEPS, late_phase_weights
+from mof_core.control.chunk import ActionChunkData
 
 #: tolerance on "sums to 1" for router weights carried as float32.
 WEIGHT_SUM_TOL = 1e-4
@@ -80,81 +82,24 @@ def matrix_to_quaternion_xyzw(rotation_matrix: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------- action chunk
-@dataclass(frozen=True)
-class ActionChunkData:
-    """An action chunk as numpy: ``actions`` (horizon, action_dim) float64, due at stamp + i·dt."""
-
-    stamp_ns: int
-    dt: float
-    actions: np.ndarray
-    channel_names: tuple[str, ...]
-    frame_id: str
-
-    @property
-    def horizon(self) -> int:
-        return int(self.actions.shape[0])
-
-    @property
-    def action_dim(self) -> int:
-        return int(self.actions.shape[1])
-
-    def due_times_ns(self) -> np.ndarray:
-        """Time (ns) each action is due: ``stamp + i·dt``."""
-        return self.stamp_ns + np.round(np.arange(self.horizon) * self.dt * _NS).astype(np.int64)
-
-
-def _check_chunk(actions: np.ndarray, channel_names: Sequence[str], dt: float, frame_id: str) -> None:
-    if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] < 1:
-        raise ValueError(f"actions must be (horizon >= 1, action_dim >= 1), got shape {actions.shape}")
-    if len(channel_names) != actions.shape[1]:
-        raise ValueError(
-            f"channel_names has {len(channel_names)} names but actions has {actions.shape[1]} channels"
-        )
-    if len(set(channel_names)) != len(channel_names):
-        raise ValueError("channel_names contains duplicates")
-    if not np.all(np.isfinite(actions)):
-        raise ValueError("actions contains non-finite values")
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive finite number of seconds, got {dt}")
-    if not frame_id:
-        raise ValueError("header.frame_id must name the base frame the actions are expressed in")
-
-
-def action_chunk_to_msg(
-    actions: np.ndarray, channel_names: Sequence[str], dt: float, stamp_ns: int, frame_id: str = "base"
-) -> ActionChunk:
-    """Build an ActionChunk: ``actions`` (horizon, action_dim) row-major into float32[]."""
-    actions = np.asarray(actions, dtype=np.float64)
-    _check_chunk(actions, channel_names, float(dt), frame_id)
+def action_chunk_to_msg(chunk: ActionChunkData) -> ActionChunk:
+    """`ActionChunkData` (valid by construction) → ActionChunk: ``actions`` row-major into float32[]."""
     msg = ActionChunk()
-    msg.header.stamp = ns_to_stamp(stamp_ns)
-    msg.header.frame_id = frame_id
-    msg.dt = float(dt)
-    msg.horizon = int(actions.shape[0])
-    msg.action_dim = int(actions.shape[1])
-    msg.channel_names = [str(n) for n in channel_names]
-    msg.actions = actions.astype(np.float32).ravel().tolist()
+    msg.header.stamp = ns_to_stamp(chunk.stamp_ns)
+    msg.header.frame_id = chunk.frame_id
+    msg.dt = chunk.dt
+    msg.horizon = chunk.horizon
+    msg.action_dim = chunk.action_dim
+    msg.channel_names = list(chunk.channel_names)
+    msg.actions = chunk.actions.astype(np.float32).ravel().tolist()
     return msg
 
 
 def action_chunk_from_msg(msg: ActionChunk) -> ActionChunkData:
-    """Read an ActionChunk back; `ValueError` names the inconsistent field."""
-    horizon, dim = int(msg.horizon), int(msg.action_dim)
-    flat = np.asarray(msg.actions, dtype=np.float64)
-    if flat.size != horizon * dim:
-        raise ValueError(
-            f"ActionChunk.actions has {flat.size} values, expected horizon*action_dim = {horizon}*{dim}"
-        )
-    actions = flat.reshape(horizon, dim)
-    frame_id = msg.header.frame_id
-    names = tuple(msg.channel_names)
-    _check_chunk(actions, names, float(msg.dt), frame_id)
-    return ActionChunkData(
-        stamp_ns=stamp_to_ns(msg.header.stamp),
-        dt=float(msg.dt),
-        actions=actions,
-        channel_names=names,
-        frame_id=frame_id,
+    """ActionChunk → `ActionChunkData`; its validation's `ValueError` names the inconsistent field."""
+    return ActionChunkData.from_flat(
+        stamp_to_ns(msg.header.stamp), float(msg.dt), int(msg.horizon), int(msg.action_dim), tuple(msg.channel_names),
+        msg.actions, msg.header.frame_id,
     )
 
 

@@ -251,9 +251,10 @@ def node_specs(node_name: str, defaults: Mapping[str, Any], yaml_name: str | Non
 
 
 # ------------------------------------------------------------------ parameter files on the command line
-def params_files(argv: Sequence[str]) -> list[str]:
-    """The ``--params-file`` arguments of a ROS command line (inside ``--ros-args``)."""
-    out: list[str] = []
+def _parameter_arguments(argv: Sequence[str]) -> list[tuple[str, str]]:
+    """The parameter arguments inside ``--ros-args`` (up to a ``--``), in command-line order:
+    (``"--params-file"``, path) and (``"-p"``, ``name:=value``)."""
+    out: list[tuple[str, str]] = []
     in_ros = False
     i = 0
     while i < len(argv):
@@ -262,11 +263,16 @@ def params_files(argv: Sequence[str]) -> list[str]:
             in_ros = True
         elif arg == "--":
             in_ros = False
-        elif in_ros and arg == "--params-file" and i + 1 < len(argv):
-            out.append(argv[i + 1])
+        elif in_ros and i + 1 < len(argv) and (arg == "--params-file" or (arg == "-p" and ":=" in argv[i + 1])):
+            out.append((arg, argv[i + 1]))
             i += 1
         i += 1
     return out
+
+
+def params_files(argv: Sequence[str]) -> list[str]:
+    """The ``--params-file`` arguments of a ROS command line (inside ``--ros-args``)."""
+    return [value for flag, value in _parameter_arguments(argv) if flag == "--params-file"]
 
 
 def _sections_for(node_name: str, data: Mapping[str, Any]) -> list[str]:
@@ -320,26 +326,16 @@ def command_line_parameters(argv: Sequence[str], node_name: str) -> dict[str, tu
     import yaml
 
     out: dict[str, tuple[str, Any]] = {}
-    in_ros = False
-    i = 0
-    while i < len(argv):
-        arg = argv[i]
-        if arg == "--ros-args":
-            in_ros = True
-        elif arg == "--":
-            in_ros = False
-        elif in_ros and arg == "--params-file" and i + 1 < len(argv):
-            data = yaml.safe_load(Path(argv[i + 1]).read_text()) or {}
+    for flag, value in _parameter_arguments(argv):
+        if flag == "--params-file":
+            data = yaml.safe_load(Path(value).read_text()) or {}
             for section in _sections_for(node_name, data):
                 flat: dict[str, Any] = {}
                 _flatten("", data[section].get("ros__parameters") or {}, flat)
-                out.update({k: (f"parameter file {argv[i + 1]}", v) for k, v in flat.items()})
-            i += 1
-        elif in_ros and arg == "-p" and i + 1 < len(argv) and ":=" in argv[i + 1]:
-            key, _, text = argv[i + 1].partition(":=")
-            out[key] = (f"-p {argv[i + 1]}", yaml.safe_load(text))
-            i += 1
-        i += 1
+                out.update({k: (f"parameter file {value}", v) for k, v in flat.items()})
+        else:
+            key, _, text = value.partition(":=")
+            out[key] = (f"-p {value}", yaml.safe_load(text))
     return out
 
 
@@ -348,16 +344,20 @@ def _is_float(value: Any) -> bool:
     return isinstance(value, float)
 
 
+def _is_int(value: Any) -> bool:
+    """An integer that is not a bool (ROS parameter types keep the two apart; Python does not)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _coerce(default: Any, value: Any) -> Any:
     """An integer (list) given for a float (list) parameter, as float(s); an empty value (YAML
     null: ``-p checkpoint:=``) for a string, as ""; anything else unchanged."""
     if value is None and isinstance(default, str):
         return ""
-    if _is_float(default) and isinstance(value, int) and not isinstance(value, bool):
+    if _is_float(default) and _is_int(value):
         return float(value)
     if (isinstance(default, (list, tuple)) and default and all(_is_float(d) for d in default)
-            and isinstance(value, (list, tuple)) and value
-            and all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+            and isinstance(value, (list, tuple)) and value and all(_is_int(v) for v in value)):
         return [float(v) for v in value]
     return value
 
@@ -371,6 +371,13 @@ def _same_type(default: Any, value: Any) -> bool:
             return False
         return not default or not value or all(_same_type(default[0], v) for v in value)
     return type(default) is type(value)
+
+
+def _wrong_type(node_name: str, spec: ParamSpec, value: Any, where: str = "") -> ParameterError:
+    """The refusal of ``value`` for ``spec`` (``where``: the file or ``-p`` argument that gave it)."""
+    at = f" ({where})" if where else ""
+    return ParameterError(f"{node_name}: parameter {spec.name} = {value!r} has the wrong type{at}; expected "
+                          f"{type(spec.default).__name__} like {spec.default!r}")
 
 
 def _descriptor(spec: ParamSpec) -> Any:
@@ -422,8 +429,7 @@ def declare_parameters(node: Node, specs: Sequence[ParamSpec], argv: Sequence[st
                 pass
         coerced = _coerce(spec.default, raw)
         if not _same_type(spec.default, coerced):
-            raise ParameterError(f"{name}: parameter {key} = {raw!r} has the wrong type ({where}); expected "
-                                 f"{type(spec.default).__name__} like {spec.default!r}")
+            raise _wrong_type(name, spec, raw, where)
         overrides[key] = Parameter(key, value=list(coerced) if isinstance(coerced, tuple) else coerced)
     values: dict[str, Any] = {}
     for spec in specs:
@@ -434,9 +440,7 @@ def declare_parameters(node: Node, specs: Sequence[ParamSpec], argv: Sequence[st
             raise ParameterError(f"{name}: parameter {spec.name} = {got!r} is outside [{spec.low}, {spec.high}] "
                                  f"({spec.description})") from None
         except InvalidParameterTypeException:
-            got = overrides[spec.name].value if spec.name in overrides else None
-            raise ParameterError(f"{name}: parameter {spec.name} = {got!r} has the wrong type; expected "
-                                 f"{type(spec.default).__name__} like {spec.default!r}") from None
+            raise _wrong_type(name, spec, overrides[spec.name].value if spec.name in overrides else None) from None
     for check in CHECKS.get(name, ()) if checks is None else checks:
         reason = check(values)
         if reason is not None:

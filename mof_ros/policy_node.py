@@ -33,6 +33,7 @@ stream, and no chunk.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from typing import Any
 
@@ -186,22 +187,20 @@ class PolicyNode(Node):
             if not self.runner.accept(chunk, self.get_clock().now().nanoseconds):
                 self.get_logger().info("dropped a chunk planned before the last reset or clock rewind")
                 return
-            self.chunk_pub.publish(
-                messages.action_chunk_to_msg(chunk.actions, chunk.channel_names, chunk.dt, chunk.stamp_ns, self.frame_id)
-            )
+            self.chunk_pub.publish(messages.action_chunk_to_msg(dataclasses.replace(chunk.data, frame_id=self.frame_id)))
             self.chunks_published += 1
             if chunk.mode == self._scripted_mode:  # a script has no router: the topic stays silent
                 self.get_logger().info(
-                    f"chunk {self.chunks_published} at t={chunk.stamp_ns / 1e9:.2f} s (scripted): planning latency "
+                    f"chunk {self.chunks_published} at t={chunk.data.stamp_ns / 1e9:.2f} s (scripted): planning latency "
                     f"{chunk.latency_s * 1e3:.0f} ms"
                 )
                 return
-            rw = messages.router_weights_to_msg(chunk.router_per_step, chunk.expert_names, chunk.mode, chunk.stamp_ns)
+            rw = messages.router_weights_to_msg(chunk.router_per_step, chunk.expert_names, chunk.mode, chunk.data.stamp_ns)
             rw.header.frame_id = self.frame_id
             self.router_pub.publish(rw)
             weights = ", ".join(f"{n} {w:.2f}" for n, w in zip(chunk.expert_names, rw.weights))
             self.get_logger().info(
-                f"chunk {self.chunks_published} at t={chunk.stamp_ns / 1e9:.2f} s: inference latency "
+                f"chunk {self.chunks_published} at t={chunk.data.stamp_ns / 1e9:.2f} s: inference latency "
                 f"{chunk.latency_s * 1e3:.0f} ms; router [{weights}]"
             )
         except ObservationError as exc:

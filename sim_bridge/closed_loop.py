@@ -322,9 +322,9 @@ class LearnedPolicy:
     def plan(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, Any]]:
         chunk = self.runner.plan(round(float(obs["time"]) * 1e9))
         self.runner.accept(chunk)
-        info = {"stamp": chunk.stamp_ns / 1e9, "router_weights": chunk.router_per_step,
+        info = {"stamp": chunk.data.stamp, "router_weights": chunk.router_per_step,
                 "expert_names": chunk.expert_names, "latency_s": chunk.latency_s}  # fmt: skip
-        return chunk.actions, info
+        return chunk.data.actions, info
 
 
 @dataclass
@@ -461,6 +461,13 @@ class ClosedLoop:
                 t0 = time.perf_counter()
                 try:
                     planned = policy.plan(obs)
+                    latency = time.perf_counter() - t0
+                    actions, info = planned if isinstance(planned, tuple) else (planned, {})
+                    actions = np.asarray(actions, dtype=float)
+                    stamp = float(info.get("stamp", float(obs["time"])))
+                    # float32: what the message carries. Actions that make no valid chunk (NaN, a
+                    # wrong width) are a refused plan, as in policy_node: nothing is published.
+                    data = ActionChunkData(round(stamp * 1e9), cfg.action_dt, actions.astype(np.float32), self.channel_names)
                 except ValueError as exc:  # a refused plan (stale observations, bad output)
                     # policy_node logs it and tries again on its next check, 0.05 s later.
                     plan_errors += 1
@@ -468,17 +475,11 @@ class ClosedLoop:
                     retry_at = t + PLAN_RETRY_PERIOD
                     planned = None
                 if planned is not None:
-                    latency = time.perf_counter() - t0
-                    actions, info = planned if isinstance(planned, tuple) else (planned, {})
-                    actions = np.asarray(actions, dtype=float)
-                    stamp = float(info.get("stamp", float(obs["time"])))
                     last_stamp = stamp
                     latencies.append(latency)
                     if "router_weights" in info:
                         router.append(np.asarray(info["router_weights"]))
                         experts = tuple(info.get("expert_names", ()))
-                    data = ActionChunkData(stamp, cfg.action_dt, actions.shape[0], actions.shape[1], self.channel_names,
-                                           actions.astype(np.float32).ravel())  # fmt: skip
                     if cfg.fixed_latency_s is not None:
                         latency = cfg.fixed_latency_s
                     latencies[-1] = latency

@@ -19,6 +19,9 @@ ones, never a refused one). ``--json`` prints {"task", "episodes", "successes", 
 "out", "stored", "refused", "peak_wrist_force_n", "per_episode": [{seed, success,
 peak_wrist_force_n, stored, refused}], ...} (episodes = attempted, success_rate = successes /
 episodes).
+
+``--workers W`` runs the episodes in W processes (multiprocessing spawn, one simulator and
+controller each); the main process stores them in seed order, so the store is the same for any W.
 """
 
 from __future__ import annotations
@@ -28,7 +31,10 @@ import json
 import math
 import sys
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,8 +50,76 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-wrist-force", type=float, default=60.0,
                         help="refuse an episode whose wrist force ever exceeds this (N, default 60)")  # fmt: skip
     parser.add_argument("--keep-failures", action="store_true", help="also store failed demonstrations")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="worker processes (one simulator each); the store does not depend on it")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace an existing store at --out")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+@dataclass(frozen=True)
+class DemoSpec:
+    """What a worker needs to build its simulator and judge its episodes (picklable)."""
+
+    task: str
+    model: str | None
+    cameras: tuple[str, ...]
+    image_size: tuple[int, int]
+    max_wrist_force: float
+    keep_failures: bool
+
+
+_DEMO: tuple[Any, DemoSpec] | None = None
+
+
+def _init_worker(spec: DemoSpec) -> None:
+    """Build this process's simulator and the scripted closed loop of `spec.task`."""
+    global _DEMO
+    from sim_bridge.closed_loop import ClosedLoop, ClosedLoopConfig
+    from sim_bridge.model import SimModelConfig
+    from sim_bridge.scripted import ACTION_DT
+    from sim_bridge.scripted_policy import ScriptedPolicy
+    from sim_bridge.sim_env import SimEnv
+
+    env = SimEnv(spec.task, SimModelConfig(model_path=spec.model, cameras=spec.cameras, image_size=spec.image_size))
+    loop_config = ClosedLoopConfig(action_dt=ACTION_DT, zero_latency=True, stop_on_success=False,
+                                   stop_when_finished=True, record=True)  # fmt: skip
+    _DEMO = (ClosedLoop(spec.task, ScriptedPolicy(spec.task, action_dt=ACTION_DT), loop_config, env=env), spec)
+
+
+def _run_seed(seed: int) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """One demonstration: its summary entry and, unless it is refused, its arrays to store."""
+    assert _DEMO is not None, "worker not initialised"
+    loop, spec = _DEMO
+    result = loop.run_episode(seed)
+    refused = ""
+    if result.peak_wrist_force_n > spec.max_wrist_force:
+        refused = f"peak wrist force {result.peak_wrist_force_n:.1f} N > {spec.max_wrist_force:g} N"
+    elif result.guard_latched:
+        refused = f"guard latched: {result.guard_reason}"
+    elif not result.success and not spec.keep_failures:
+        refused = "task failed"
+    entry = {"seed": seed, "success": result.success, "peak_wrist_force_n": round(result.peak_wrist_force_n, 2),
+             "base_travel_m": round(result.base_travel_m, 4), "stored": not refused, "refused": refused}  # fmt: skip
+    return entry, (None if refused else result.arrays())
+
+
+def _episodes(spec: DemoSpec, seeds: list[int], workers: int) -> Iterator[tuple[dict[str, Any], dict[str, Any] | None]]:
+    """The episodes of ``seeds`` in seed order, run here (workers 1) or in a process pool."""
+    global _DEMO
+    if workers == 1 or len(seeds) == 1:
+        _init_worker(spec)
+        try:
+            yield from (_run_seed(s) for s in seeds)
+        finally:
+            if _DEMO is not None:
+                _DEMO[0].env.close()
+                _DEMO = None
+        return
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(min(workers, len(seeds)), initializer=_init_worker, initargs=(spec,)) as pool:
+        yield from pool.imap(_run_seed, seeds)  # in order: the store's order does not depend on timing
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,12 +127,9 @@ def run(args: argparse.Namespace) -> int:
 
     from mof_core.action_space import ActionLayout
     from mof_core.data.store import EpisodeStore
-    from sim_bridge.closed_loop import ClosedLoop, ClosedLoopConfig
-    from sim_bridge.model import CAMERA_NAMES, SimModelConfig
+    from sim_bridge.model import CAMERA_NAMES
     from sim_bridge.scripted import ACTION_DT
-    from sim_bridge.scripted_policy import ScriptedPolicy
-    from sim_bridge.sim_env import SimEnv
-    from sim_bridge.tasks import EVAL_SEEDS, is_eval_seed
+    from sim_bridge.tasks import EVAL_SEEDS, TASKS, is_eval_seed
 
     if args.episodes < 1:
         print("mof demos: --episodes must be >= 1", file=sys.stderr)
@@ -74,48 +145,36 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.workers < 1:
+        print(f"mof demos: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
     cameras = () if args.low_dim else CAMERA_NAMES
-    config = SimModelConfig(model_path=args.model, cameras=cameras, image_size=tuple(args.image_size))
     out = Path(args.out)
-    env = SimEnv(args.task, config)
     try:
         store = EpisodeStore.create(
             out, layout=ActionLayout.bimanual(), cameras=cameras, image_size=tuple(args.image_size),
             action_dt=ACTION_DT, robot_model="rby1a", task=args.task, overwrite=args.overwrite,
-            objects=env.task.objects,
+            objects=TASKS[args.task].objects,
         )  # fmt: skip
     except FileExistsError as exc:
         print(f"mof demos: {exc}", file=sys.stderr)
-        env.close()
         return 2
-    loop_config = ClosedLoopConfig(action_dt=ACTION_DT, zero_latency=True, stop_on_success=False,
-                                   stop_when_finished=True, record=True)  # fmt: skip
-    loop = ClosedLoop(args.task, ScriptedPolicy(args.task, action_dt=ACTION_DT), loop_config, env=env)
+    spec = DemoSpec(task=args.task, model=args.model, cameras=tuple(cameras), image_size=tuple(args.image_size),
+                    max_wrist_force=args.max_wrist_force, keep_failures=args.keep_failures)  # fmt: skip
     keys = store.keys
     successes = stored = 0
     per_episode: list[dict[str, object]] = []
     start = time.monotonic()
-    bar = tqdm(seeds, desc=f"demos {args.task}", unit="ep", file=sys.stderr)
-    for seed in bar:
-        result = loop.run_episode(seed)
-        successes += int(result.success)
-        refused = ""
-        if result.peak_wrist_force_n > args.max_wrist_force:
-            refused = f"peak wrist force {result.peak_wrist_force_n:.1f} N > {args.max_wrist_force:g} N"
-        elif result.guard_latched:
-            refused = f"guard latched: {result.guard_reason}"
-        elif not result.success and not args.keep_failures:
-            refused = "task failed"
-        if not refused:
-            arrays = result.arrays()
-            store.add_episode({k: arrays[k] for k in keys}, seed=seed, success=result.success)
+    bar = tqdm(total=len(seeds), desc=f"demos {args.task}", unit="ep", file=sys.stderr)
+    for entry, arrays in _episodes(spec, seeds, args.workers):
+        successes += int(entry["success"])
+        if arrays is not None:
+            store.add_episode({k: arrays[k] for k in keys}, seed=entry["seed"], success=entry["success"])
             stored += 1
-        per_episode.append({"seed": seed, "success": result.success,
-                            "peak_wrist_force_n": round(result.peak_wrist_force_n, 2),
-                            "base_travel_m": round(result.base_travel_m, 4), "stored": not refused,
-                            "refused": refused})  # fmt: skip
+        per_episode.append(entry)
+        bar.update(1)
         bar.set_postfix(success=f"{successes}/{len(per_episode)}", stored=stored)
-    env.close()
+    bar.close()
     elapsed = time.monotonic() - start
     stored_peaks = [float(e["peak_wrist_force_n"]) for e in per_episode if e["stored"]]  # type: ignore[arg-type]
     summary = {

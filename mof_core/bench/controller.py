@@ -160,7 +160,7 @@ def run_benchmark(
                 actions[i, arm.rot_col1] = home[k][:3, 0]
                 actions[i, arm.rot_col2] = home[k][:3, 1]
                 actions[i, arm.gripper.start] = 0.5
-        return ActionChunkData(stamp, action_dt, horizon, layout.dim, layout.channel_names, actions.astype(np.float32).ravel())
+        return ActionChunkData(round(stamp * 1e9), action_dt, actions.astype(np.float32), layout.channel_names)
 
     drive = controller.ik.drive
     zeros = np.zeros(3)

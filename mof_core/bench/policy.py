@@ -68,7 +68,7 @@ from mof_core.policy.inference import (
     rss_bytes,
     weights_bytes,
 )
-from mof_core.policy.mof import MoFPolicy
+from mof_core.policy.mof import Execution, MoFPolicy
 from mof_core.policy.static_sampling import GraphSampler
 from mof_core.rotation import axis_angle_to_matrix
 
@@ -241,7 +241,7 @@ def bench_config(name: str, repeats: int, warmup: int, batch: int, seed: int, wi
             policies[dt].set_inference_dtype(DTYPES[dt], device)
     paths: dict[str, Callable[[], Any]] = {}
 
-    def call(p: MoFPolicy, execution: str, o: dict[str, torch.Tensor] = dev_obs) -> Callable[[], Any]:
+    def call(p: MoFPolicy, execution: Execution, o: dict[str, torch.Tensor] = dev_obs) -> Callable[[], Any]:
         return lambda: p.predict_action(o, generator=torch.Generator().manual_seed(seed), execution=execution)
 
     paths["naive_loop"] = call(policy, "loop")

@@ -27,7 +27,7 @@ import math
 import pathlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, Literal
 
 from mof_core import robot_model
 
@@ -176,7 +176,7 @@ class AdmittanceConfig:
     """
 
     enabled: bool = True
-    mode: str = "translation_force"
+    mode: Literal["translation_force"] = "translation_force"
     desired_wrench: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     stiffness_translational: tuple[float, ...] = (300.0, 300.0, 300.0)
     stiffness_rotational: tuple[float, ...] = (1.0, 1.0, 1.0)

@@ -39,6 +39,7 @@ import collections
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Final, Literal
 
 import numpy as np
 import pinocchio as pin
@@ -55,7 +56,12 @@ from mof_core.control.lowpass import PoseLowPass, VectorLowPass
 from mof_core.control.odom_history import OdomHistory
 from mof_core.control.scheduler import VALUES, TargetQueue
 
-IDLE, TRACKING, HOLDING, LATCHED = "idle", "tracking", "holding", "latched"
+#: what the controller is doing this cycle (`ControlOutput.mode`, /wbc/status mode)
+ControllerMode = Literal["idle", "tracking", "holding", "latched"]
+IDLE: Final = "idle"
+TRACKING: Final = "tracking"
+HOLDING: Final = "holding"
+LATCHED: Final = "latched"
 SIDES: tuple[str, str] = ("left", "right")
 #: Joints whose measured positions the controller needs.
 REQUIRED_JOINTS: tuple[str, ...] = robot_model.ACTUATED_JOINTS
@@ -67,7 +73,7 @@ class ControllerStatusData:
     """Mirror of mof_msgs/ControllerStatus."""
 
     stamp: float = 0.0
-    mode: str = IDLE
+    mode: ControllerMode = IDLE
     reason: str = ""
     guard_latched: bool = False
     guard_side: str = ""
@@ -161,8 +167,7 @@ class WholeBodyController:
         self._odom_jump_stamp = -math.inf
         #: Odometry readings that arrived older than the newest (see `set_odom`), newest last.
         self._odom_early: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=64)
-        self._last_chunk: ActionChunkData | None = None
-        self._last_chunk_actions = np.zeros(0)
+        self._last_chunk: ActionChunkData | None = None  # a chunk equal to it is a redelivery
         #: Chunks ignored as exact duplicates of the last accepted one.
         self.duplicate_chunks = 0
         #: The previous cycle's QP command u (zeros after a hold), for the acceleration limits.
@@ -387,20 +392,10 @@ class WholeBodyController:
         self._odom_jump = ""
         self._any_chunk = True
         self._last_chunk = chunk
-        self._last_chunk_actions = np.array(chunk.actions, copy=True)
         return ""
 
     def _is_duplicate(self, chunk: ActionChunkData) -> bool:
-        last = self._last_chunk
-        return (
-            last is not None
-            and chunk.stamp == last.stamp
-            and chunk.dt == last.dt
-            and chunk.horizon == last.horizon
-            and chunk.frame_id == last.frame_id
-            and tuple(chunk.channel_names) == tuple(last.channel_names)
-            and np.array_equal(np.asarray(chunk.actions), self._last_chunk_actions)
-        )
+        return self._last_chunk is not None and chunk == self._last_chunk  # every field, actions bitwise
 
     def _odometry_behind(self, stamp: float) -> bool:
         """Whether odometry at ``stamp`` has not arrived yet: none at all (a policy that starts
@@ -498,7 +493,7 @@ class WholeBodyController:
                     return fault
         return ""
 
-    def _hold(self, now: float, mode: str, reason: str) -> ControlOutput:
+    def _hold(self, now: float, mode: ControllerMode, reason: str) -> ControlOutput:
         out = self.output
         out.velocity[:] = 0.0
         self._previous_u[:] = 0.0

@@ -51,24 +51,32 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, get_args
 
 from mof_core.action_space import ActionLayout
 from mof_core.diffusion_config import BETA_SCHEDULES as BETA_SCHEDULES  # re-exported: the diffusion
 from mof_core.diffusion_config import SchedulerConfig as SchedulerConfig  # layer owns them (old path works)
 from mof_core.frames import FRAME_NAMES
 
-METHODS = ("mof", "dp", "moe_dp")
-WEIGHTINGS = ("router", "uniform", "single")
-DENOISERS = ("unet", "dit")
-LAYOUTS = ("bimanual", "bimanual_hand", "real")
+# Each choice is a Literal type (for the checker) and the tuple of its values (for the validation
+# in __post_init__, which is what refuses a wrong string read from a YAML / JSON / --set).
+Method = Literal["mof", "dp", "moe_dp"]
+Weighting = Literal["router", "uniform", "single"]
+Denoiser = Literal["unet", "dit"]
+LayoutName = Literal["bimanual", "bimanual_hand", "real"]
 #: what the "w/ Ortho Proj" ablation projects (module docstring): nothing, state and expert
 #: noise by Gram-Schmidt (the authors' code), or the state by SVD (this project's first version).
-ORTHO_PROJECTIONS = ("none", "gram_schmidt", "svd_state")
-#: a boolean ``ortho_projection`` of a config written before the field became a string.
-LEGACY_ORTHO_PROJECTION = {False: "none", True: "svd_state"}
+OrthoProjection = Literal["none", "gram_schmidt", "svd_state"]
 #: how the per-expert auxiliary losses are combined: Σ_m (the paper) or (1/E) Σ_m (authors' code).
-AUX_REDUCTIONS = ("sum", "mean")
+AuxReduction = Literal["sum", "mean"]
+METHODS: tuple[Method, ...] = get_args(Method)
+WEIGHTINGS: tuple[Weighting, ...] = get_args(Weighting)
+DENOISERS: tuple[Denoiser, ...] = get_args(Denoiser)
+LAYOUTS: tuple[LayoutName, ...] = get_args(LayoutName)
+ORTHO_PROJECTIONS: tuple[OrthoProjection, ...] = get_args(OrthoProjection)
+AUX_REDUCTIONS: tuple[AuxReduction, ...] = get_args(AuxReduction)
+#: a boolean ``ortho_projection`` of a config written before the field became a string.
+LEGACY_ORTHO_PROJECTION: dict[bool, OrthoProjection] = {False: "none", True: "svd_state"}
 #: low-dimensional observation keys a policy may use (docs/interfaces.md).
 LOWDIM_KEYS = ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos")
 
@@ -184,16 +192,16 @@ class PolicyConfig:
     """A MoF policy or one of its baselines; see the module docstring."""
 
     name: str = "mof"
-    method: str = "mof"
+    method: Method = "mof"
     experts: tuple[str, ...] = ("base_rel", "left", "right", "rel_traj")
     canonical: str = "base_rel"
-    weighting: str = "router"
+    weighting: Weighting = "router"
     lambda_aux: float = 1.0
     #: "sum" (the paper's L_aux) or "mean" (the authors' code); see the module docstring.
-    aux_reduction: str = "sum"
+    aux_reduction: AuxReduction = "sum"
     #: "none", "gram_schmidt" (the authors' ablation) or "svd_state"; see the module docstring.
-    ortho_projection: str = "none"
-    layout: str = "bimanual"
+    ortho_projection: OrthoProjection = "none"
+    layout: LayoutName = "bimanual"
     horizon: int = 16
     n_obs_steps: int = 2
     n_action_steps: int = 8
@@ -209,7 +217,7 @@ class PolicyConfig:
     #: step, `mof_core.data.store`); each expert sees them at the newest step in its own frame
     #: (`mof_core.frames.express_objects`). Empty: a policy blind to the objects.
     objects: tuple[str, ...] = ()
-    denoiser: str = "unet"
+    denoiser: Denoiser = "unet"
     unet: UnetConfig = field(default_factory=UnetConfig)
     dit: DiTConfig = field(default_factory=DiTConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)

@@ -42,7 +42,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -66,7 +66,9 @@ from mof_core.normalizer import ExpertFramePlan, FrameNormalizer, NormalizedFram
 from mof_core.policy.config import PolicyConfig
 from mof_core.policy.outputs import PolicyOutput
 
-EXECUTIONS = ("batched", "loop")
+#: how the frame experts run: stacked into one batched computation, or one after another
+Execution = Literal["batched", "loop"]
+EXECUTIONS: tuple[Execution, ...] = get_args(Execution)
 
 
 @dataclass
@@ -254,7 +256,7 @@ class MoFPolicy(nn.Module):
         self._executor().bind(dtype, device)
 
     def expert_predictions(
-        self, x_m: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, execution: str | None = None
+        self, x_m: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, execution: Execution | None = None
     ) -> torch.Tensor:
         """ε_m (E, B, H, D) for inputs (E, B, H, D), steps k (scalar or (B,)), cond (E, B, G)."""
         execution = execution or ("batched" if self.config.batched_experts else "loop")
@@ -276,7 +278,7 @@ class MoFPolicy(nn.Module):
         return action
 
     def denoising_terms(
-        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: str = "loop"
+        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: Execution = "loop"
     ) -> DenoisingTerms:
         """One training-style noising of a batch (x0 in the canonical frame, ε ~ N(0, I), k ~ U)
         and every prediction the losses compare: what `compute_loss` and the per-expert error
@@ -299,7 +301,7 @@ class MoFPolicy(nn.Module):
                               plan=plan)
 
     def compute_loss(
-        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: str = "loop"
+        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: Execution = "loop"
     ) -> dict[str, torch.Tensor]:
         """{loss, loss_mix, loss_aux} for a batch of observation windows and raw base-frame chunks.
 
@@ -317,7 +319,7 @@ class MoFPolicy(nn.Module):
 
     # ------------------------------------------------------------------ inference
     def predict_action(
-        self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: str | None = None
+        self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: Execution | None = None
     ) -> PolicyOutput:
         """Sample one action chunk per observation window (see `PolicyOutput`).
 
@@ -325,6 +327,11 @@ class MoFPolicy(nn.Module):
         module's train/eval mode; `generator` seeds the initial noise."""
         ops = self._require_ops()
         was_training = self.training
+        # Already all in eval mode (a loaded policy): nothing to switch. Switching the ~600
+        # modules there and back cost ~4 ms a chunk, measured in `mof rollout`.
+        if not was_training and not any(m.training for m in self.modules()):
+            with torch.no_grad():
+                return self._predict(obs, ops, generator, execution)
         self.eval()
         try:
             with torch.no_grad():
@@ -333,7 +340,7 @@ class MoFPolicy(nn.Module):
             self.train(was_training)
 
     def _predict(
-        self, obs: Mapping[str, torch.Tensor], ops: NormalizedFrameOps, generator: torch.Generator | None, execution: str | None
+        self, obs: Mapping[str, torch.Tensor], ops: NormalizedFrameOps, generator: torch.Generator | None, execution: Execution | None
     ) -> PolicyOutput:
         cond, router_cond, reported = self.conditioning(obs)
         b = cond.shape[1]

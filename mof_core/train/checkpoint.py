@@ -109,6 +109,10 @@ def optimizer_to_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, to
     return tensors, groups
 
 
+#: param-group keys that choose an implementation of the same update, kept from the live optimizer
+_UPDATE_IMPLEMENTATION = ("foreach", "fused", "capturable", "differentiable")
+
+
 def optimizer_from_tensors(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
                            groups: list[dict[str, Any]]) -> None:
     """Inverse of `optimizer_to_tensors` (checks the parameter count of every group)."""
@@ -122,7 +126,11 @@ def optimizer_from_tensors(optimizer: torch.optim.Optimizer, tensors: dict[str, 
     for name, value in tensors.items():
         _, idx, key = name.split("/", 2)
         state.setdefault(int(idx), {})[key] = value
-    fixed_groups = [{k: (tuple(v) if k == "betas" else v) for k, v in g.items()} for g in groups]
+    # how the update runs (fused / foreach kernels) is the optimizer's own choice, not state: a
+    # checkpoint written by a foreach optimizer resumes in a fused one and vice versa
+    fixed_groups = [{**{k: (tuple(v) if k == "betas" else v) for k, v in g.items()},
+                     **{k: now[k] for k in _UPDATE_IMPLEMENTATION if k in now}}
+                    for g, now in zip(groups, current["param_groups"])]
     optimizer.load_state_dict({"state": state, "param_groups": fixed_groups})
 
 

@@ -15,6 +15,7 @@ copied, not averaged. The shadow is a plain ``{name: tensor}`` dict, saved with 
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import TypeAlias
 
 import torch
 from torch import nn
@@ -26,6 +27,12 @@ def ema_decay(step: int, power: float = 0.75, inv_gamma: float = 1.0, min_decay:
         raise ValueError(f"step must be >= 0, got {step}")
     value = 1.0 - (1.0 + step / inv_gamma) ** (-power)
     return float(min(max(value, min_decay), max_decay))
+
+
+#: (shadows, live tensors) of the averaged state-dict entries, two aligned lists (`torch._foreach_lerp_`).
+_AveragedPairs: TypeAlias = tuple[list[torch.Tensor], list[torch.Tensor]]
+#: (shadow, live tensor) of each copied entry (buffers, non-float or frozen tensors).
+_CopiedPairs: TypeAlias = list[tuple[torch.Tensor, torch.Tensor]]
 
 
 class EMA:
@@ -49,6 +56,8 @@ class EMA:
         self.max_decay = max_decay
         self.step = 0
         self.shadow: dict[str, torch.Tensor] = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        #: (model, its averaged pairs, its copied pairs) of the last `_pairs` call (see there).
+        self._cache: tuple[nn.Module, _AveragedPairs, _CopiedPairs] | None = None
 
     def decay(self) -> float:
         return ema_decay(self.step, self.power, self.inv_gamma, self.min_decay, self.max_decay)
@@ -65,15 +74,13 @@ class EMA:
         for shadow, value in copied:
             shadow.copy_(value)
 
-    def _pairs(
-        self, model: nn.Module
-    ) -> tuple[tuple[list[torch.Tensor], list[torch.Tensor]], list[tuple[torch.Tensor, torch.Tensor]]]:
+    def _pairs(self, model: nn.Module) -> tuple[_AveragedPairs, _CopiedPairs]:
         """(shadows, live tensors) of the averaged entries and (shadow, live) of the copied ones.
 
         Built once per model: ``state_dict()`` values share storage with the parameters and
         buffers, which the optimizer updates in place, so the references stay current (building
         the state dict every step cost ~10 ms of a 0.2 s CPU step)."""
-        cache = getattr(self, "_cache", None)
+        cache = self._cache
         if cache is not None and cache[0] is model:
             return cache[1], cache[2]
         trainable = {name for name, p in model.named_parameters() if p.requires_grad}

@@ -153,9 +153,12 @@ def train(
     policy.to(device)
     policy.train()
     params = [p for p in policy.parameters() if p.requires_grad]
-    # foreach: one kernel per parameter list, not per tensor (torch picks it on CUDA only; on a CPU
-    # the per-tensor loop over the four experts' ~400 tensors cost ~15 % of a step)
-    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
+    # fused: one kernel for the whole AdamW update of every parameter (torch ≥ 2.4 on CPU and
+    # CUDA). Measured on the lowdim MoF (408 tensors, 2.9 M parameters, one core): 11 ms a step
+    # against 39 ms for foreach and ~70 ms for the per-tensor loop torch picks on a CPU by default,
+    # of a ~220 ms step. The same algorithm: the updates agree to float round-off.
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
+                                  fused=torch.device(device).type in ("cpu", "cuda"))
     schedule = CosineWarmupSchedule(optimizer, cfg.warmup_steps, cfg.steps)
     ema = EMA(policy, power=cfg.ema_power, max_decay=cfg.ema_max_decay) if cfg.use_ema else None
     stream = BatchStream(len(sampler), cfg.batch_size, cfg.seed, ctx.rank, ctx.world_size)
@@ -218,7 +221,7 @@ def train(
             loss_sum += float(loss.detach())
             loss_n += 1
         if cfg.grad_clip_norm > 0:
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm, foreach=True)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         schedule.advance()

@@ -112,7 +112,7 @@ def chunk_from_poses(
             actions[i, arm.gripper.start] = grippers[0] if side == "left" else grippers[1]
         if look_at is not None:
             actions[i, layout.points[0].position] = look_at
-    return ActionChunkData(stamp, dt, horizon, layout.dim, layout.channel_names, actions.astype(np.float32).ravel())
+    return ActionChunkData(round(stamp * 1e9), dt, actions.astype(np.float32), layout.channel_names)
 
 
 def translated(T: np.ndarray, offset: np.ndarray) -> np.ndarray:

@@ -265,10 +265,17 @@ def _bad_chunk(fn: Callable[[ActionChunkData, float], ActionChunkData]) -> Injec
     return inject
 
 
-def _nan_at(chunk: ActionChunkData, index: int) -> ActionChunkData:
-    a = np.array(chunk.actions, dtype=float)
-    a[index] = np.nan
-    return dataclasses.replace(chunk, actions=a)
+def _unbuildable(build: Callable[[ActionChunkData], object]) -> Inject:
+    """A message that makes no valid chunk: controller_node's converter refuses it (ValueError)
+    and reports it as an input fault, the path `controller_node._on_chunk` takes."""
+
+    def inject(c: WholeBodyController, r: KinematicRobot, t: float) -> float:
+        with pytest.raises(ValueError) as refused:
+            build(home_chunk(t))
+        c.input_fault("chunk", str(refused.value))
+        return t
+
+    return inject
 
 
 def _later_without(*missing: str) -> Inject:
@@ -297,11 +304,14 @@ def _call(fn: Callable[[WholeBodyController, KinematicRobot, float], object]) ->
 
 
 BAD_INPUTS: dict[str, tuple[Inject, str]] = {
-    "nan chunk": (_bad_chunk(lambda c, t: _nan_at(c, 4)), "non-finite"),
-    "inf chunk": (_bad_chunk(lambda c, t: dataclasses.replace(c, actions=np.full(c.actions.size, np.inf))), "non-finite"),
-    "wrong size chunk": (_bad_chunk(lambda c, t: dataclasses.replace(c, actions=c.actions[:-20])), "expected horizon"),
-    "unknown layout": (_bad_chunk(lambda c, t: dataclasses.replace(c, channel_names=("a",) * 20)), "unknown channel layout"),
-    "out-of-order chunk": (_bad_chunk(lambda c, t: dataclasses.replace(c, stamp=t - 0.5)), "out-of-order"),
+    "nan chunk": (_unbuildable(lambda c: dataclasses.replace(c, actions=np.where(np.arange(c.horizon)[:, None] == 4, np.nan, c.actions))),
+                  "non-finite"),
+    "inf chunk": (_unbuildable(lambda c: dataclasses.replace(c, actions=np.full_like(c.actions, np.inf))), "non-finite"),
+    "wrong size chunk": (_unbuildable(lambda c: ActionChunkData.from_flat(
+        c.stamp_ns, c.dt, c.horizon, c.action_dim, c.channel_names, c.actions.ravel()[:-20], c.frame_id)), "expected horizon"),
+    "unknown layout": (_bad_chunk(lambda c, t: dataclasses.replace(c, channel_names=tuple(f"c{i}" for i in range(20)))),
+                       "unknown channel layout"),
+    "out-of-order chunk": (_bad_chunk(lambda c, t: dataclasses.replace(c, stamp_ns=round((t - 0.5) * 1e9))), "out-of-order"),
     "stale chunk": (_call(lambda c, r, t: c.submit_chunk(home_chunk(t - 0.02), t + 6.0)), "stale"),
     "converter refused chunk": (_call(lambda c, r, t: c.input_fault("chunk", "ActionChunk.actions has 3 values")), "refused"),
     "joint missing": (_call(lambda c, r, t: c.set_joint_state(t, STATE_JOINTS[1:], r.joints[1:])), "lack"),

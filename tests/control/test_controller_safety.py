@@ -127,7 +127,7 @@ def test_near_parallel_rotation_columns_are_refused() -> None:
     actions = np.array(chunk.actions, dtype=np.float32).reshape(chunk.horizon, chunk.action_dim)
     arm = layout.arm("left")
     actions[:, arm.rot_col2] = actions[:, arm.rot_col1] + np.float32(1e-6) * np.array([0, 0, 1], np.float32)
-    reason = controller.submit_chunk(dataclasses.replace(chunk, actions=actions.ravel()), t + DT)
+    reason = controller.submit_chunk(dataclasses.replace(chunk, actions=actions), t + DT)
     assert "nearly parallel" in reason, reason
     t = robot.run(t, 1, DT)
     assert controller.mode == HOLDING

@@ -75,7 +75,7 @@ def test_hand_targets_ahead_are_reached_by_driving_the_base() -> None:
                 for side in ("left", "right"):
                     pose, arm = base_inv @ target(t + i * ACTION_DT, side), layout.arm(side)
                     rows[i, arm.position], rows[i, arm.rot_col1], rows[i, arm.rot_col2] = pose[:3, 3], pose[:3, 0], pose[:3, 1]
-            chunk = ActionChunkData(t, ACTION_DT, HORIZON, layout.dim, layout.channel_names, rows.astype(np.float32).ravel())
+            chunk = ActionChunkData(round(t * 1e9), ACTION_DT, rows.astype(np.float32), layout.channel_names)
             assert controller.submit_chunk(chunk, t) == ""
         out = controller.step(t)
         assert out.status.mode == TRACKING, out.status.reason

@@ -39,7 +39,7 @@ def make_chunk(stamp: float, x0: float, horizon: int = 8, dt: float = 0.2, layou
             a[i, arm.rot_col1] = T[:3, 0]
             a[i, arm.rot_col2] = T[:3, 1]
             a[i, arm.gripper.start] = i / horizon
-    return ActionChunkData(stamp, dt, horizon, layout.dim, layout.channel_names, a.ravel())
+    return ActionChunkData(round(stamp * 1e9), dt, a, layout.channel_names)
 
 
 def queue_with(*chunks_and_now: tuple[ActionChunkData, float]) -> TargetQueue:
@@ -63,7 +63,7 @@ def test_decoding_gram_schmidts_non_orthonormal_columns() -> None:
     arm = L20.arm("left")
     a[:, arm.rot_col1] *= 1.3  # not unit
     a[:, arm.rot_col2] += 0.05 * a[:, arm.rot_col1]  # not orthogonal
-    d = decode_chunk(dataclasses.replace(c, actions=a.ravel()), CFG)
+    d = decode_chunk(dataclasses.replace(c, actions=a), CFG)
     for R in d.rotations[:, 0]:
         np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
         assert np.linalg.det(R) == pytest.approx(1.0)
@@ -74,7 +74,7 @@ def test_real_layout_carries_the_look_at_point() -> None:
     c = make_chunk(0.0, 0.0, horizon=3, layout=ActionLayout.real())
     a = np.asarray(c.actions).reshape(3, 23).copy()
     a[:, 20:23] = [1.0, 2.0, 3.0]
-    d = decode_chunk(dataclasses.replace(c, actions=a.ravel()), CFG)
+    d = decode_chunk(dataclasses.replace(c, actions=a), CFG)
     assert d.look_at is not None
     np.testing.assert_allclose(d.look_at, np.tile([1.0, 2.0, 3.0], (3, 1)))
 
@@ -82,25 +82,22 @@ def test_real_layout_carries_the_look_at_point() -> None:
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (lambda c: dataclasses.replace(c, actions=np.where(np.arange(c.actions.size) == 7, np.nan, c.actions)), "non-finite"),
-        (lambda c: dataclasses.replace(c, actions=np.where(np.arange(c.actions.size) == 3, np.inf, c.actions)), "non-finite"),
-        (lambda c: dataclasses.replace(c, actions=c.actions[:-1]), "expected horizon"),
-        (lambda c: dataclasses.replace(c, horizon=c.horizon + 1), "expected horizon"),
         (lambda c: dataclasses.replace(c, channel_names=tuple(reversed(c.channel_names))), "unknown channel layout"),
-        (lambda c: dataclasses.replace(c, channel_names=ActionLayout.bimanual(6).channel_names, action_dim=30), "unknown channel layout"),
-        (lambda c: dataclasses.replace(c, action_dim=23), "action_dim"),
-        (lambda c: dataclasses.replace(c, dt=0.0), "dt"),
-        (lambda c: dataclasses.replace(c, dt=float("nan")), "dt"),
+        (lambda c: dataclasses.replace(c, actions=np.zeros((c.horizon, 30)), channel_names=ActionLayout.bimanual(6).channel_names),
+         "unknown channel layout"),
+        (lambda c: dataclasses.replace(c, actions=c.actions[:1]), "horizon 1 outside"),
+        (lambda c: dataclasses.replace(c, actions=np.tile(c.actions[:1], (CFG.max_horizon + 1, 1))), r"horizon 1025 outside \[2, 1024\]"),
         (lambda c: dataclasses.replace(c, dt=5.0), "max_action_dt_s"),
-        (lambda c: dataclasses.replace(c, stamp=float("inf")), "stamp"),
         (lambda c: dataclasses.replace(c, frame_id="odom"), "frame_id"),
         (lambda c: dataclasses.replace(c, actions=np.zeros_like(c.actions)), "rotation"),
-        (lambda c: dataclasses.replace(c, actions=np.where(np.arange(c.actions.size) % 20 == 18, 1.3, c.actions)), "gripper"),
+        (lambda c: dataclasses.replace(c, actions=np.where(np.arange(20) == 18, 1.3, c.actions)), "gripper"),
     ],
 )
-def test_bad_chunks_are_refused_naming_the_problem(change, message: str) -> None:  # type: ignore[no-untyped-def]
+def test_chunks_this_controller_cannot_execute_are_refused_naming_the_problem(change, message: str) -> None:  # type: ignore[no-untyped-def]
+    """Valid chunks (tests/control/test_chunk.py covers invalid ones) that decoding refuses."""
+    chunk = change(make_chunk(0.0, 0.0))
     with pytest.raises(ChunkRejected, match=message):
-        decode_chunk(change(make_chunk(0.0, 0.0)), CFG)
+        decode_chunk(chunk, CFG)
 
 
 def test_a_new_chunk_replaces_the_queue_from_its_first_time_on() -> None:
@@ -174,7 +171,7 @@ def test_slightly_out_of_range_grippers_are_clipped() -> None:
     c = make_chunk(0.0, 0.0, horizon=3)
     a = np.asarray(c.actions).reshape(3, 20).copy()
     a[:, 18] = [-0.1, 0.5, 1.2]
-    d = decode_chunk(dataclasses.replace(c, actions=a.ravel()), CFG)
+    d = decode_chunk(dataclasses.replace(c, actions=a), CFG)
     np.testing.assert_allclose(d.grippers[:, 0], [0.0, 0.5, 1.0])
 
 

@@ -192,3 +192,36 @@ def test_a_checkpoint_trained_with_objects_declares_and_requires_them(store: Epi
         policy.predict_action({k: v for k, v in obs.items() if k != "objects/tray"})
     with pytest.raises(ValueError, match=r"lacks the observation keys \['objects/tray'\]"):
         prepare_training(run, store, progress=False)  # a store without the object
+
+
+@pytest.mark.parametrize(("saved_by", "resumed_by"), [("foreach", "fused"), ("fused", "foreach")])
+def test_optimizer_state_moves_between_update_implementations(saved_by: str, resumed_by: str) -> None:
+    """The optimizer's moments and step count survive a checkpoint exactly; whether the update
+    runs fused or foreach is the live optimizer's choice (a foreach-era checkpoint resumes in the
+    fused optimizer the loop now builds), and both take the same next step to round-off."""
+    from mof_core.train.checkpoint import optimizer_from_tensors, optimizer_to_tensors
+
+    torch.manual_seed(0)
+    params = [torch.nn.Parameter(torch.randn(5, 3)), torch.nn.Parameter(torch.randn(7))]
+    saved = torch.optim.AdamW(params, lr=1e-2, **{saved_by: True})  # type: ignore[arg-type]
+    for _ in range(3):
+        for p in params:
+            p.grad = torch.randn_like(p)
+        saved.step()
+    tensors, groups = optimizer_to_tensors(saved)
+    tensors = {k: v.clone() for k, v in tensors.items()}  # as read from disk: no memory shared with `saved`
+    copies = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    resumed = torch.optim.AdamW(copies, lr=1e-2, **{resumed_by: True})  # type: ignore[arg-type]
+    optimizer_from_tensors(resumed, tensors, groups)
+    group = resumed.param_groups[0]
+    assert bool(group.get(resumed_by)) and not group.get(saved_by)
+    for p, q in zip(params, copies):
+        for key in ("exp_avg", "exp_avg_sq", "step"):
+            torch.testing.assert_close(resumed.state[q][key].float(), saved.state[p][key].float(), rtol=0, atol=0)
+    grads = [torch.randn_like(p) for p in params]
+    for opt, ps in ((saved, params), (resumed, copies)):
+        for p, g in zip(ps, grads):
+            p.grad = g.clone()
+        opt.step()
+    for p, q in zip(params, copies):
+        torch.testing.assert_close(q, p, rtol=1e-6, atol=1e-7)

@@ -58,9 +58,9 @@ def test_plan_gives_a_chunk_at_the_newest_observation(policy, proprio) -> None: 
     _feed(runner, 0.0, 1.0)
     assert runner.due(S)
     chunk = runner.plan(S)
-    assert chunk.stamp_ns == S
-    assert chunk.actions.shape == (policy.config.horizon, 20) and np.all(np.isfinite(chunk.actions))
-    assert chunk.channel_names == tuple(policy.layout.channel_names)
+    assert chunk.data.stamp_ns == S
+    assert chunk.data.actions.shape == (policy.config.horizon, 20) and np.all(np.isfinite(chunk.data.actions))
+    assert chunk.data.channel_names == tuple(policy.layout.channel_names)
     assert chunk.router_per_step.shape == (policy.config.scheduler.num_inference_steps, 4)
     np.testing.assert_allclose(chunk.router_per_step.sum(axis=1), 1.0, atol=1e-5)
     assert chunk.expert_names == ("base_rel", "left", "right", "rel_traj") and chunk.mode == "router"
@@ -99,7 +99,7 @@ def test_chunks_are_replan_period_apart_in_robot_time(policy, proprio) -> None: 
     _feed(runner, 0.0, 0.3, base_x=5.0)
     assert runner.due(round(0.3 * S))
     chunk = runner.plan(round(0.3 * S))
-    assert chunk.stamp_ns == round(0.3 * S)
+    assert chunk.data.stamp_ns == round(0.3 * S)
 
 
 def test_a_chunk_planned_before_a_reset_is_dropped(policy, proprio) -> None:  # type: ignore[no-untyped-def]
@@ -120,13 +120,13 @@ def test_a_chunk_planned_on_the_clock_before_a_rewind_is_dropped(policy, proprio
     _feed(runner, 9.0, 10.0)
     assert runner.due(10 * S)
     straddling = runner.plan(10 * S)  # inference starts on the old clock ...
-    assert straddling.stamp_ns == 10 * S
+    assert straddling.data.stamp_ns == 10 * S
     _feed(runner, 0.0, 0.5, base_x=5.0)  # ... the sim resets meanwhile; no /mof/reset yet
     assert not runner.accept(straddling, now_ns=round(0.5 * S))
     # the next chunk comes from the new episode at once, and is accepted on the new clock
     assert runner.due(round(0.5 * S))
     fresh = runner.plan(round(0.5 * S))
-    assert fresh.stamp_ns == round(0.5 * S)
+    assert fresh.data.stamp_ns == round(0.5 * S)
     assert runner.accept(fresh, now_ns=round(0.55 * S))
     assert not runner.due(round(0.6 * S))  # and replanning is paced from it
     # a chunk stamped ahead of the clock is dropped even when no earlier reading showed the
@@ -192,7 +192,7 @@ def test_point_clouds_are_resampled_and_must_be_in_the_base_frame(proprio) -> No
     assert points.shape == (2, 32, 3)
     assert all(any(np.allclose(p, c) for c in cloud) for p in points.reshape(-1, 3))
     chunk = runner.plan(S)
-    assert np.all(np.isfinite(chunk.actions))
+    assert np.all(np.isfinite(chunk.data.actions))
 
 
 def _tray_pose(t: float) -> np.ndarray:
@@ -219,7 +219,7 @@ def test_object_poses_are_one_more_aligned_stream(proprio) -> None:  # type: ign
     assert obs["objects/tray"].shape == (1, 2, 4, 4) and obs["objects/tray"].dtype == np.float32
     for k, stamp in enumerate(window.sample_stamps_ns["objects"]):
         np.testing.assert_allclose(obs["objects/tray"][0, k], _tray_pose(stamp / S), atol=1e-6)
-    assert runner.plan(S).actions.shape == (policy.config.horizon, 20)
+    assert runner.plan(S).data.actions.shape == (policy.config.horizon, 20)
     # the same staleness rule as every stream: objects that stopped 0.6 s ago refuse the window
     _feed(runner, 1.0, 1.6)
     with pytest.raises(ObservationError, match=r"'objects' is 0\.600 s old"):
@@ -265,13 +265,91 @@ def test_the_scripted_demonstrator_runs_through_the_runner_on_the_live_state(pro
     assert runner.due(now)
     chunk = runner.plan(now)
     assert chunk.mode == SCRIPTED_MODE and chunk.router_per_step.size == 0 and chunk.expert_names == ()
-    assert chunk.actions.shape == (16, 20) and chunk.stamp_ns == now
+    assert chunk.data.actions.shape == (16, 20) and chunk.data.stamp_ns == now
     reference = ScriptedPolicy("lift_tray")
     obs = env.observation(images=False)
-    np.testing.assert_allclose(chunk.actions, reference.plan(obs), atol=1e-4)
-    # a reset restarts the script: the next chunk starts again from where the hands are now
+    np.testing.assert_allclose(chunk.data.actions, reference.plan(obs), atol=1e-4)
+    assert runner.accept(chunk, now)
+    # a reset restarts the script: the next chunk starts again from where the hands are now (nothing
+    # commands the robot, so they are still at home), while the script it replaces has moved on
     runner.reset()
-    assert scripted._t0 is None
+    _feed_sim(runner, env, 1.0)
+    now = round(env.time * S)
+    restart = runner.plan(now)
+    obs = env.observation(images=False)
+    np.testing.assert_allclose(_hand_positions(restart.data.actions[0], scripted.layout), _hand_positions_of(obs), atol=1e-4)
+    continued = reference.plan(obs)[0]
+    assert np.abs(_hand_positions(continued, scripted.layout) - _hand_positions_of(obs)).max() > 1e-2
+
+
+def _feed_sim(runner: PolicyRunner, env, duration: float) -> None:  # type: ignore[no-untyped-def]
+    """Step ``env`` (no command: the robot holds) for ``duration`` s, feeding the runner at 100 Hz."""
+    for _ in range(round(duration / 0.01)):
+        env.step(duration=0.01)
+        stamp = round(env.time * S)
+        names, q, _ = env.joint_state()
+        runner.add_joint_state(stamp, names, q)
+        runner.add_base_pose(stamp, env.base_pose())
+        objects = env.object_poses_base()
+        runner.add_objects(stamp, list(objects), np.stack(list(objects.values())))
+
+
+def _hand_positions(action: np.ndarray, layout) -> np.ndarray:  # type: ignore[no-untyped-def]
+    return np.concatenate([action[layout.arm("left").position], action[layout.arm("right").position]])
+
+
+def _hand_positions_of(obs: dict) -> np.ndarray:
+    return np.concatenate([obs["ee_left"][:3, 3], obs["ee_right"][:3, 3]])
+
+
+class _ResetDuringPlan:
+    """A scripted planner whose next plan is overtaken by a reset: policy_node runs /mof/reset on its
+    executor thread while the worker thread plans, so `PolicyRunner.reset` can come between the
+    worker's observation window and the planner's call. Armed by setting ``runner``."""
+
+    def __init__(self, inner) -> None:  # type: ignore[no-untyped-def]
+        self.inner = inner
+        self.runner: PolicyRunner | None = None
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.runner is not None:
+            runner, self.runner = self.runner, None
+            runner.reset()  # the service, on the other thread, while this plan runs
+        return self.inner.plan(obs)
+
+
+def test_a_reset_during_a_plan_restarts_the_script_from_the_live_state_after_it(proprio) -> None:  # type: ignore[no-untyped-def]
+    # The plan that the reset overtakes uses the pre-reset observation; it must neither be
+    # published nor start the new episode's script (its chunks would continue a script started
+    # before the reset): the first plan after the reset starts from where the hands are then.
+    from mof_core.planner_policy import PlannerPolicy
+    from sim_bridge.model import SimModelConfig
+    from sim_bridge.scripted_policy import ScriptedPolicy
+    from sim_bridge.sim_env import SimEnv
+
+    env = SimEnv("lift_tray", SimModelConfig(cameras=()))
+    env.reset(seed=3)
+    scripted = ScriptedPolicy("lift_tray")
+    racing = _ResetDuringPlan(scripted)
+    runner = PolicyRunner(PlannerPolicy(racing, scripted.layout, scripted.horizon, scripted.action_dt, env.task.objects),
+                          RunnerConfig(replan_period=0.8), proprio)
+    _feed_sim(runner, env, 0.3)
+    first = runner.plan(round(env.time * S))
+    assert runner.accept(first, round(env.time * S))
+    _feed_sim(runner, env, 0.8)
+    racing.runner = runner
+    overtaken = runner.plan(round(env.time * S))
+    assert not runner.accept(overtaken, round(env.time * S))
+    _feed_sim(runner, env, 1.0)
+    now = round(env.time * S)
+    assert runner.due(now)
+    restart = runner.plan(now)
+    assert runner.accept(restart, now)
+    hands = _hand_positions_of(env.observation(images=False))
+    np.testing.assert_allclose(_hand_positions(restart.data.actions[0], scripted.layout), hands, atol=1e-4)
 
 
 def test_planner_policy_restarts_the_script_when_the_clock_goes_back() -> None:

@@ -99,6 +99,7 @@ class SensorBench:
     def home_chunk(self, drift_x_per_step: float = 0.0) -> Any:
         """An ActionChunk from the home hand poses (drifting in x by ``drift_x_per_step``), grippers 0.5."""
         from mof_core.action_space import ActionLayout
+        from mof_core.control.chunk import ActionChunkData
         from mof_ros import messages
         from tests.control.helpers import ee_poses, pinocchio_model
 
@@ -110,7 +111,7 @@ class SensorBench:
             actions[:, arm.position] = T[:3, 3] + np.outer(np.arange(16) * drift_x_per_step, [1.0, 0.0, 0.0])
             actions[:, arm.rot_col1], actions[:, arm.rot_col2] = T[:3, 0], T[:3, 1]
             actions[:, arm.gripper.start] = 0.5
-        return messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, self.ns)
+        return messages.action_chunk_to_msg(ActionChunkData(self.ns, 0.2, actions, layout.channel_names))
 
 
 def test_controller_node_modes_guard_and_sim_time(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]

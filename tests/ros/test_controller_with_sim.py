@@ -24,6 +24,7 @@ def test_controller_tracks_a_chunk_in_the_simulator(ros_env, ros_domain_id, tmp_
     from sensor_msgs.msg import JointState
 
     from mof_core.action_space import ActionLayout
+    from mof_core.control.chunk import ActionChunkData
     from mof_ros import messages
     from tests.control.helpers import STATE_JOINTS, ee_poses, pinocchio_model
 
@@ -86,7 +87,7 @@ def test_controller_tracks_a_chunk_in_the_simulator(ros_env, ros_domain_id, tmp_
                 actions[:, arm.rot_col1], actions[:, arm.rot_col2] = T[:3, 0], T[:3, 1]
                 actions[:, arm.gripper.start] = 0.0
             t0 = sim_now()
-            chunk_pub.publish(messages.action_chunk_to_msg(actions, layout.channel_names, 0.2, round(t0 * 1e9)))
+            chunk_pub.publish(messages.action_chunk_to_msg(ActionChunkData(round(t0 * 1e9), 0.2, actions, layout.channel_names)))
             status.clear()
             deadline = time.monotonic() + 180  # liveness only
             while (not status or sim_now() < t0 + 3.0) and time.monotonic() < deadline:

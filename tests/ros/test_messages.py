@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from mof_core.control.chunk import ActionChunkData
 from mof_ros import messages as m
 
 finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False, width=32)
@@ -58,6 +61,10 @@ def test_zero_quaternion_is_refused() -> None:
         m.quaternion_xyzw_to_matrix([0, 0, 0, 0])
 
 
+def _chunk(actions: np.ndarray, names: list[str], dt: float = 0.2, ns: int = 0, frame_id: str = "base") -> ActionChunkData:
+    return ActionChunkData(ns, dt, actions, tuple(names), frame_id)
+
+
 @given(
     arrays(np.float32, st.tuples(st.integers(1, 20), st.integers(1, 12)), elements=finite),
     st.floats(1e-3, 1.0),
@@ -65,39 +72,48 @@ def test_zero_quaternion_is_refused() -> None:
 )
 def test_action_chunk_round_trip(actions: np.ndarray, dt: float, ns: int) -> None:
     names = [f"c{i}" for i in range(actions.shape[1])]
-    msg = m.action_chunk_to_msg(actions, names, dt, ns, frame_id="base")
+    chunk = _chunk(actions, names, dt, ns)
+    msg = m.action_chunk_to_msg(chunk)
     assert (msg.horizon, msg.action_dim) == actions.shape
+    assert m.stamp_to_ns(msg.header.stamp) == ns and msg.header.frame_id == "base"
     data = m.action_chunk_from_msg(msg)
+    assert data == chunk  # every field, the float32 actions bitwise
     np.testing.assert_array_equal(data.actions, actions.astype(np.float64))
-    assert data.channel_names == tuple(names) and data.frame_id == "base"
     assert data.stamp_ns == ns and data.dt == dt
-    assert data.due_times_ns()[0] == ns
-    if data.horizon > 1:
-        assert abs(int(data.due_times_ns()[1] - ns) - dt * 1e9) <= 1
 
 
 def test_action_chunk_row_major_layout() -> None:
     actions = np.arange(6, dtype=np.float32).reshape(2, 3)
-    msg = m.action_chunk_to_msg(actions, ["a", "b", "c"], 0.2, 0)
+    msg = m.action_chunk_to_msg(_chunk(actions, ["a", "b", "c"]))
     assert list(msg.actions) == [0, 1, 2, 3, 4, 5]
 
 
-def test_action_chunk_bad_inputs_are_named() -> None:
-    good = np.zeros((4, 3))
-    with pytest.raises(ValueError, match="channel_names"):
-        m.action_chunk_to_msg(good, ["a", "b"], 0.2, 0)
-    with pytest.raises(ValueError, match="non-finite"):
-        m.action_chunk_to_msg(np.full((4, 3), np.nan), ["a", "b", "c"], 0.2, 0)
-    with pytest.raises(ValueError, match="dt"):
-        m.action_chunk_to_msg(good, ["a", "b", "c"], 0.0, 0)
-    msg = m.action_chunk_to_msg(good, ["a", "b", "c"], 0.2, 0)
+def test_action_chunk_bad_messages_are_named() -> None:
+    """The checks are ActionChunkData's (tests/control/test_chunk.py has them all): a message
+    reaches them field by field."""
+    good = _chunk(np.zeros((4, 3)), ["a", "b", "c"])
+    msg = m.action_chunk_to_msg(good)
     msg.horizon = 5
     with pytest.raises(ValueError, match="horizon\\*action_dim"):
         m.action_chunk_from_msg(msg)
-    msg = m.action_chunk_to_msg(good, ["a", "b", "c"], 0.2, 0)
+    msg = m.action_chunk_to_msg(good)
     msg.header.frame_id = ""
     with pytest.raises(ValueError, match=r"header\.frame_id"):
         m.action_chunk_from_msg(msg)
+    msg = m.action_chunk_to_msg(good)
+    msg.channel_names = ["a", "b"]
+    with pytest.raises(ValueError, match="channel_names"):
+        m.action_chunk_from_msg(msg)
+    msg = m.action_chunk_to_msg(good)
+    msg.actions[4] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        m.action_chunk_from_msg(msg)
+    msg = m.action_chunk_to_msg(good)
+    msg.dt = 0.0
+    with pytest.raises(ValueError, match="dt"):
+        m.action_chunk_from_msg(msg)
+    with pytest.raises(ValueError, match="stamp_ns must be >= 0"):
+        m.action_chunk_to_msg(dataclasses.replace(good, stamp_ns=-1))
 
 
 def test_action_chunk_has_one_frame_field_and_documents_the_channel_names() -> None:
@@ -108,7 +124,7 @@ def test_action_chunk_has_one_frame_field_and_documents_the_channel_names() -> N
     from mof_ros.recorder import message_definition
 
     assert "frame_id" not in ActionChunk.get_fields_and_field_types()
-    msg = m.action_chunk_to_msg(np.zeros((2, 3)), ["a", "b", "c"], 0.2, 0, frame_id="world")
+    msg = m.action_chunk_to_msg(_chunk(np.zeros((2, 3)), ["a", "b", "c"], frame_id="world"))
     assert m.action_chunk_from_msg(msg).frame_id == "world"  # what the controller then refuses
     names = ActionLayout.bimanual().channel_names
     own = message_definition("mof_msgs/msg/ActionChunk").split("=" * 80)[0]

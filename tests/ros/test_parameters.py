@@ -53,6 +53,29 @@ def test_params_file_checks(tmp_path: Path) -> None:
     check_params_files(["exe", "--ros-args", "--params-file", str(wildcard)], "controller_node")
 
 
+def test_command_line_parameters_are_read_in_rcl_order(tmp_path: Path) -> None:
+    """Files and ``-p`` in command-line order (the last one wins), only inside ``--ros-args``,
+    only this node's sections, each value with where it came from."""
+    from mof_ros.parameters import command_line_parameters
+
+    first = tmp_path / "first.yaml"
+    first.write_text("controller_node:\n  ros__parameters:\n    rate_hz: 50.0\n    guard:\n      force_limit_n: 80.0\n"
+                     "policy_node:\n  ros__parameters:\n    horizon: 8\n")
+    later = tmp_path / "later.yaml"
+    later.write_text("/**:\n  ros__parameters:\n    rate_hz: 100\n")
+    argv = ["exe", "-p", "outside:=1", "--ros-args", "--params-file", str(first), "-p", "rate_hz:=20.0",
+            "-p", "not-an-assignment", "--params-file", str(later), "-p", "guard.force_limit_n:=90.0", "--",
+            "-p", "after:=1", "--params-file", str(first)]
+    assert command_line_parameters(argv, "controller_node") == {
+        "rate_hz": (f"parameter file {later}", 100),
+        "guard.force_limit_n": ("-p guard.force_limit_n:=90.0", 90.0),
+    }
+    assert command_line_parameters(argv[:8], "controller_node")["rate_hz"] == ("-p rate_hz:=20.0", 20.0)
+    assert command_line_parameters(argv, "policy_node") == {"horizon": (f"parameter file {first}", 8),
+                                                           "rate_hz": (f"parameter file {later}", 100),
+                                                           "guard.force_limit_n": ("-p guard.force_limit_n:=90.0", 90.0)}
+
+
 def _run_controller(extra: str | None, tmp_path: Path, env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
     cmd = [executable("controller_node"), "--ros-args", "--params-file", CONTROLLER_YAML]
     if extra is not None:

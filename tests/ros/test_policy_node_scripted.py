@@ -38,28 +38,25 @@ class Listener:
         self.node.create_subscription(Odometry, "/odom", lambda msg: self.odom_stamps.add(m.stamp_to_ns(msg.header.stamp)), 50)
         self.ros.spin_in_background()
 
-    def call_reset(self) -> bool:
+    def call_reset(self) -> tuple[bool, int]:
+        """Call /mof/reset: whether it succeeded, and how many chunks had arrived when the request
+        was sent (every later one may be the restart: the node plans it as soon as the reset is
+        handled, and it can arrive before the reply is seen here)."""
         from std_srvs.srv import Trigger
 
         client = self.node.create_client(Trigger, "/mof/reset")
         assert client.wait_for_service(timeout_sec=30.0)
+        sent_after = len(self.chunks)
         future = client.call_async(Trigger.Request())
         deadline = time.monotonic() + 30.0
         while not future.done() and time.monotonic() < deadline:
             time.sleep(0.05)
-        return bool(future.done() and future.result().success)
+        return bool(future.done() and future.result().success), sent_after
 
     def close(self) -> None:
         self.ros.close()
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="open defect (2026-12-16): after /mof/reset the first chunks start 2.0 cm and 8.6 cm ahead of the "
-    "hands in x (0.521 against 0.501 m), in most runs since the stop-11 changes (and with the stop-10 version "
-    "of this test): the restart is not from the live state, or a pre-reset plan is still in flight; not "
-    "diagnosed yet (docs/loop.md, Known limits)",
-)
 def test_scripted_policy_node_plans_from_the_live_state_of_the_simulator(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from mof_core.action_space import ActionLayout
     from sim_bridge.model import SimModelConfig
@@ -85,11 +82,13 @@ def test_scripted_policy_node_plans_from_the_live_state_of_the_simulator(ros_env
             wait_chunks(3)
             # a new episode restarts the script from the live state (the first chunks may have gone
             # out before this listener was discovered, so the restart is the chunk to check)
-            assert listener.call_reset()
-            n_before_reset = len(listener.chunks)
-            # two chunks after the reset returned: a chunk planned just before the reset may still
-            # be on its way (it continues the old script), the next one is after the reset
-            wait_chunks(n_before_reset + 2)
+            reset, n_before_reset = listener.call_reset()
+            assert reset
+            # two chunks after the reply: the restart is planned as soon as the reset is handled
+            # (it may arrive before the reply does), and a chunk planned just before the reset may
+            # still be on its way (it continues the old script), so the restart is one of the chunks
+            # from the request on, at the latest the second after the reply
+            wait_chunks(len(listener.chunks) + 2)
     finally:
         listener.close()
     logs = read_logs(tmp_path / "logs")
@@ -112,18 +111,24 @@ def test_scripted_policy_node_plans_from_the_live_state_of_the_simulator(ros_env
         assert chunk.horizon == 16 and chunk.action_dim == 20 and chunk.dt == pytest.approx(0.2)
         assert chunk.frame_id == "base" and chunk.channel_names == tuple(layout.channel_names)
         assert np.all(np.isfinite(chunk.actions))
-    gaps = np.diff([c.stamp_ns for c in listener.chunks[:n_before_reset]]) / 1e9  # a reset plans at once
-    # one chunk per replan period of sim time: a chunk is due REPLAN after the last one's stamp and
-    # is stamped at its newest observation, at most max_obs_age (0.5 s) older than the clock
-    # (the last gap may already be the reset's immediate replan: the reset can land before the
-    # count of chunks before it is taken)
-    assert np.all(gaps[:-1] >= REPLAN - 0.5) and np.all(gaps > 0), gaps
     # the reset restarts the script: a chunk after it starts where the hands are (the FK of
-    # /joint_states, base frame), while a chunk that continues the old script starts centimetres
-    # ahead (0.52 against 0.50 m in x one chunk in): of the two after the reset, one is the restart
+    # /joint_states, base frame), while a chunk that continues a script starts centimetres ahead
+    # (0.52 against 0.50 m in x one replan in, 0.59 two in): the first such chunk from the request
+    # on is the restart
     hands = np.concatenate([reference.ee_pose_base("left")[:3, 3], reference.ee_pose_base("right")[:3, 3]])
     starts = [np.concatenate([c.actions[0][layout.arms[0].position], c.actions[0][layout.arms[1].position]])
-              for c in listener.chunks[n_before_reset:n_before_reset + 2]]  # fmt: skip
+              for c in listener.chunks]  # fmt: skip
     errors = [float(np.abs(s - hands).max()) for s in starts]
-    assert min(errors) < 1e-2, errors
+    after = [i for i in range(n_before_reset, len(errors)) if errors[i] < 1e-2]
+    assert after, errors[n_before_reset:]
+    restart = after[0]
+    stamps = [c.stamp_ns for c in listener.chunks]
+    # nothing planned before the reset goes out after the restart: the stamps only grow
+    assert np.all(np.diff(stamps) > 0), np.diff(stamps) / 1e9
+    # one chunk per replan period of sim time, before the reset and after the restart: a chunk is
+    # due REPLAN after the last one's stamp and is stamped at its newest observation, at most
+    # max_obs_age (0.5 s) older than the clock (the restart itself is planned at once)
+    for run in (stamps[:restart], stamps[restart:]):
+        gaps = np.diff(run) / 1e9
+        assert np.all(gaps >= REPLAN - 0.5), gaps
     assert listener.weights == []  # the router topic stays silent in scripted mode

@@ -246,3 +246,24 @@ def test_a_refused_plan_is_retried_after_the_nodes_check_period(make_env) -> Non
     result = ClosedLoop("lift_tray", RefusesTwice(), config, env=env).run_episode(SEED)
     assert result.plans_refused == 2 and all("stale" in r for r in result.refusals)
     assert [round(s, 6) for s, _ in result.chunk_times] == [0.1]  # two retries 0.05 s apart
+
+
+class PlansNaNTwice(RefusesTwice):
+    """Its first two plans hold a NaN (actions that make no valid ActionChunkData)."""
+
+    def plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        self.calls += 1
+        actions = np.array(self.inner.plan(obs), dtype=float)
+        if self.calls <= 2:
+            actions[3, 5] = np.nan
+        return actions
+
+
+def test_actions_that_make_no_chunk_are_a_refused_plan_as_in_policy_node(make_env) -> None:
+    """policy_node publishes nothing when the chunk cannot be built: the controller never sees it."""
+    env = make_env("lift_tray")
+    config = ClosedLoopConfig(zero_latency=True, episode_time=0.5)
+    result = ClosedLoop("lift_tray", PlansNaNTwice(), config, env=env).run_episode(SEED)
+    assert result.plans_refused == 2 and result.chunks_refused == 0
+    assert all("plan refused: chunk has non-finite actions (first at step 3" in r for r in result.refusals), result.refusals
+    assert [round(s, 6) for s, _ in result.chunk_times] == [0.1]

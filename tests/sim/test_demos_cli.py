@@ -81,3 +81,27 @@ def test_demos_refuse_episodes_over_the_wrist_force_limit(tmp_path, capsys) -> N
     code = main(["demos", "--task", "lift_tray", "--episodes", "1", "--out", str(tmp_path / "z"), "--low-dim",
                  "--max-wrist-force", "0"])  # fmt: skip
     assert code == 2 and "max-wrist-force" in capsys.readouterr().err
+
+
+def test_demos_in_worker_processes_store_the_same_episodes_in_seed_order(tmp_path, capsys) -> None:
+    """--workers 2 runs the seeds in two processes; the store (order, seeds, every array) is the
+    one a single process writes."""
+    stores = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        code = main(["demos", "--task", "lift_tray", "--episodes", "3", "--out", str(out), "--seed", "50",
+                     "--low-dim", "--json", "--workers", str(workers)])  # fmt: skip
+        assert code == 0
+        summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert [e["seed"] for e in summary["per_episode"]] == [50, 51, 52]
+        stores[workers] = EpisodeStore.open(out)
+    one, two = stores[1], stores[2]
+    assert two.episode_seeds == one.episode_seeds == [50, 51, 52]
+    for i in range(3):
+        a, b = one.episode(i), two.episode(i)
+        assert set(a) == set(b)
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    code = main(["demos", "--task", "lift_tray", "--episodes", "1", "--out", str(tmp_path / "w0"), "--low-dim",
+                 "--workers", "0"])  # fmt: skip
+    assert code == 2 and "--workers" in capsys.readouterr().err
