@@ -22,5 +22,11 @@ sim_bridge_node:
     real_time_factor: 1.0
     # Most simulation time (s) one tick may catch up; beyond it the simulation slows down.
     max_catch_up: 0.05
+    # true: every tick advances one state period, and once the controller follows /clock, waits
+    # for its command stamped at the time just published, so each command acts over its own
+    # control period whatever the load (the simulation slows down instead; sim_bridge/node.py).
+    lockstep: true
+    # Seconds (wall) a lockstep tick waits for the controller's command before stepping without it.
+    lockstep_timeout: 0.2
     # Seconds (wall) between real-time factor reports in the log.
     report_period: 5.0

@@ -31,6 +31,7 @@ BENCH_TARGETS: dict[str, tuple[str, str]] = {
     "policy": ("mof_core.bench.policy", "per-chunk latency of MoF (naive vs batched) and DP"),
     "controller": ("mof_core.bench.controller", "full 100 Hz controller cycle latency"),
     "frames": ("mof_core.bench.frames", "cost of the frame transforms next to a denoiser"),
+    "rollout": ("sim_bridge.rollout_bench", "CPU time of `mof rollout` per component (inference, physics, controller, ...)"),
 }
 
 

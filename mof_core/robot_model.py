@@ -131,7 +131,8 @@ JOINT_VELOCITY_LIMITS: dict[str, float] = {
 #: Default pose of the actuated joints (rad) that tasks start from: torso leaning forward with
 #: the chest upright (shoulders 0.17 m ahead of the base origin, 1.22 m high), tool centres at
 #: (0.5, ±0.22, 0.92) m in the base frame pointing down (R = diag(1, -1, -1)), head pitched down.
-#: Found with the DLS IK of sim_bridge.ik on the MJCF.
+#: Found with the damped-least-squares IK sim_bridge had then (removed: the controller's IK is the
+#: only one now); tests/core/test_robot_model.py::test_home_pose_is_where_its_doc_says checks it.
 HOME_POSITIONS: dict[str, float] = {
     "torso_0": 0.0, "torso_1": 0.9, "torso_2": -1.2, "torso_3": 0.3, "torso_4": 0.0, "torso_5": 0.0,
     "right_arm_0": -0.561, "right_arm_1": -0.834, "right_arm_2": 0.492, "right_arm_3": -2.014,

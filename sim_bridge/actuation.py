@@ -157,6 +157,8 @@ class JointVelocityActuation:
                 break
         if len(self.grip_act) != 2:
             raise ValueError("model lacks a motor on one finger of each gripper")
+        self._neg_v_max = -self.v_max
+        self._n_arm = len(self.arm_act)
         self.command = JointCommand.hold()
         self.q_ref = np.zeros(len(jids))
         self.grip_ref = np.array(self.grip_open)
@@ -188,25 +190,31 @@ class JointVelocityActuation:
         velocity = self.command.velocity
         if self._since_command > self.gains.command_timeout:
             velocity = np.zeros_like(velocity)  # stale command: hold still
-        # np.minimum(np.maximum(·)) is np.clip without its dispatch overhead (this runs every
-        # physics step: it was a third of the step's cost).
-        v = np.minimum(np.maximum(velocity, -self.v_max), self.v_max)
-        n_arm = len(self.arm_act)
-        q = data.qpos[self.arm_qpos]
-        ref = self.q_ref + h * v[:n_arm]
+        # This runs every physics step (500 Hz): np.minimum(np.maximum(·)) is np.clip without its
+        # dispatch overhead, MjData's arrays are fetched once, and the grippers' scalar arithmetic
+        # is on Python floats (the same float64 operations as on NumPy scalars, at a fraction of
+        # the cost): ~35 → ~22 µs a step on the 2-core CI machine.
+        v = np.minimum(np.maximum(velocity, self._neg_v_max), self.v_max)
+        n_arm = self._n_arm
+        v_arm = v[:n_arm]
+        qpos, qvel, ctrl, qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
+        q = qpos[self.arm_qpos]
+        ref = self.q_ref + h * v_arm
         ref = np.minimum(np.maximum(ref, q - self.gains.max_lead), q + self.gains.max_lead)
         self.q_ref = np.minimum(np.maximum(ref, self.arm_ctrl_lo), self.arm_ctrl_hi)
-        data.ctrl[self.arm_act] = self.q_ref
-        data.qfrc_applied[:] = 0.0
-        data.qfrc_applied[self.arm_dof] = data.qfrc_bias[self.arm_dof] + self.arm_ff * v[:n_arm] * (self.q_ref == ref)
+        ctrl[self.arm_act] = self.q_ref
+        qfrc[:] = 0.0
+        qfrc[self.arm_dof] = data.qfrc_bias[self.arm_dof] + self.arm_ff * v_arm * (self.q_ref == ref)
         dv = self.gains.wheel_acceleration * h
         self.wheel_ref = self.wheel_ref + np.minimum(np.maximum(v[n_arm:] - self.wheel_ref, -dv), dv)
-        data.ctrl[self.wheel_act] = self.wheel_ref
+        ctrl[self.wheel_act] = self.wheel_ref
         step = self.gains.gripper_speed * h
+        kp, kd, limit = self.gains.gripper_kp, self.gains.gripper_kd, self.gains.gripper_force
+        gripper = self.command.gripper.tolist()
+        grip_ref = self.grip_ref.tolist()
         for k, (act, qadr, dof, q_open) in enumerate(zip(self.grip_act, self.grip_qpos, self.grip_dof, self.grip_open)):
-            goal = q_open * (1.0 - self.command.gripper[k])
-            # Scalar clips as min/max: np.clip's dispatch costs more than the physics step here.
-            self.grip_ref[k] += min(max(float(goal - self.grip_ref[k]), -step), step)
-            force = self.gains.gripper_kp * (self.grip_ref[k] - data.qpos[qadr]) - self.gains.gripper_kd * data.qvel[dof]
-            limit = self.gains.gripper_force
-            data.ctrl[act] = min(max(float(force), -limit), limit)
+            goal = q_open * (1.0 - gripper[k])
+            r = grip_ref[k] + min(max(goal - grip_ref[k], -step), step)
+            self.grip_ref[k] = r
+            force = kp * (r - float(qpos[qadr])) - kd * float(qvel[dof])
+            ctrl[act] = min(max(force, -limit), limit)

@@ -22,6 +22,22 @@ The node paces physics against the wall clock: each timer tick advances simulati
 CPU slows the simulation instead of stalling it) and logs the achieved real-time factor. Its
 timer runs on the steady clock, so it steps with ``use_sim_time`` true or false (it is the
 source of /clock; its stamps are the simulation's time either way).
+
+Lockstep (``lockstep``, on in config/sim_bridge.yaml): the controller computes each command for
+one period Δt = 1/``state_rate`` from the state of its stamp, and its model of the robot (the
+IK's displacement x = Δt·u, the latency compensation's Σ q̇_k Δt) holds only if the command is
+applied over [stamp, stamp + Δt]. Free-running, a tick advances by whatever wall time passed
+(10–50 ms on a loaded machine) with the one command that had arrived, so commands act late and
+for the wrong length (measured in `mof sim`: 30–90 ms after their stamp in sim time, against
+2 ms in the in-process loop). In lockstep a tick advances exactly Δt, and while the controller
+follows the clock (its newest command is stamped at most `LOCKSTEP_FOLLOW_S` of sim time before
+the time just published) the next tick waits for the command stamped at the time just published
+— at most ``lockstep_timeout`` s of wall time, after which it steps with the command it has.
+The simulation then slows down with the slowest of simulator and controller, each command acts
+over its own period, and the loop behaves as the in-process one (`sim_bridge.closed_loop`)
+whatever the load. With no controller on its clock (none yet, one that has gone silent, or
+commands not stamped with the simulation's time) it only paces against the wall clock, one Δt
+per tick.
 """
 
 from __future__ import annotations
@@ -38,13 +54,17 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from mof_core import robot_model as rm
 from mof_core.rotation import matrix_to_quaternion
-from sim_bridge.actuation import JointCommand
+from sim_bridge.actuation import ActuationGains, JointCommand
 from sim_bridge.model import CAMERA_NAMES, SimModelConfig
 from sim_bridge.sim_env import SimEnv
 from sim_bridge.tasks import EVAL_SEEDS
 
 #: the task objects' poses (mof_msgs/ObjectPoses, base frame), what policy_node subscribes to.
 OBJECT_POSES_TOPIC = "/mof/object_poses"
+#: Lockstep waits for a controller whose newest command is at most this much sim time (s) older
+#: than the clock: one that lags some ticks (it catches up while the simulator waits), not one
+#: that stopped (the actuation's command timeout: a command this old is dropped anyway).
+LOCKSTEP_FOLLOW_S = ActuationGains().command_timeout
 
 
 def stamp_parts(t: float) -> tuple[int, int]:
@@ -74,6 +94,7 @@ class SimBridgeNode(Node):
             "task": "lift_tray", "seed": -1, "model_path": "", "low_dim": False, "cameras": list(CAMERA_NAMES),
             "image_height": 84, "image_width": 84, "state_rate": 100.0, "camera_rate": 10.0,
             "real_time_factor": 1.0, "max_catch_up": 0.05, "report_period": 5.0,
+            "lockstep": False, "lockstep_timeout": 0.2,
         }
         # descriptors (description, range, read-only but the seed), checked parameter files
         p = declare_parameters(self, node_specs("sim_bridge_node", defaults, "sim_bridge.yaml"))
@@ -88,15 +109,26 @@ class SimBridgeNode(Node):
         self.rtf_target = float(p["real_time_factor"])
         self.max_catch_up = float(p["max_catch_up"])
         self.report_period = float(p["report_period"])
+        self.lockstep = bool(p["lockstep"])
+        self.lockstep_timeout = float(p["lockstep_timeout"])
         for name, value, lo, hi in (
             ("state_rate", self.state_rate, 1.0, 1000.0),
             ("camera_rate", self.camera_rate, 0.1, 100.0),
             ("real_time_factor", self.rtf_target, 0.01, 100.0),
             ("max_catch_up", self.max_catch_up, 0.001, 1.0),
+            ("lockstep_timeout", self.lockstep_timeout, 0.001, 10.0),
         ):
             if not lo <= value <= hi:
                 raise ValueError(f"parameter {name}={value} outside [{lo}, {hi}]")
         self.env = SimEnv(task, SimModelConfig(model_path=model_path, cameras=cameras, image_size=image_size))
+        #: Physics steps of one tick in lockstep: one state (= control) period.
+        self._period_steps = max(1, round(1.0 / (self.state_rate * self.env.timestep)))
+        #: Stamp (s) of the newest accepted command; the newest published time (lockstep).
+        self._command_stamp = -math.inf
+        self._published = -math.inf
+        self._published_wall = time.monotonic()
+        #: Ticks that waited the whole lockstep_timeout and stepped without the awaited command.
+        self.lockstep_timeouts = 0
         self._next_eval_seed = EVAL_SEEDS.start
         self._reset(self._episode_seed())
 
@@ -143,6 +175,9 @@ class SimBridgeNode(Node):
         self._sim0 = self.env.time
         self._next_camera = self.env.time
         self._report_wall, self._report_sim = self._wall0, self._sim0  # the rate report restarts too
+        # the clock went back: the old episode's commands answer nothing of the new one
+        self._command_stamp = -math.inf
+        self._published = -math.inf
 
     def _on_reset(self, request, response):
         try:
@@ -172,6 +207,9 @@ class SimBridgeNode(Node):
             return
         self.accepted += 1
         self.env.set_command(command)
+        self._command_stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        if self.lockstep and self._answers(self._published):
+            self._tick()  # the awaited command: step now, not on the next timer tick
 
     def _warn_refusal(self, reason: str) -> None:
         """Log a refused command, at most once a second per distinct reason.
@@ -197,7 +235,25 @@ class SimBridgeNode(Node):
             if self.context.ok():
                 raise
 
+    def _answers(self, t: float) -> bool:
+        """Whether the newest command was computed on the clock ``t`` (stamped at ``t``, to 0.1 ms)."""
+        return abs(self._command_stamp - t) < 1e-4
+
+    def _awaiting_command(self, now: float) -> bool:
+        """Lockstep: hold the next tick for the command of the time just published, if the
+        controller follows this clock (`LOCKSTEP_FOLLOW_S`) and the wait is not over."""
+        newest = self._published
+        if not (newest - LOCKSTEP_FOLLOW_S <= self._command_stamp < newest - 1e-4):
+            return False  # answered already, or no controller on this clock (yet): do not wait
+        if now - self._published_wall < self.lockstep_timeout:
+            return True
+        self.lockstep_timeouts += 1
+        return False
+
     def _advance(self) -> None:
+        if self.lockstep:
+            self._advance_lockstep()
+            return
         now = time.monotonic()
         ideal = self._sim0 + (now - self._wall0) * self.rtf_target
         target = min(ideal, self.env.time + self.max_catch_up)
@@ -212,10 +268,37 @@ class SimBridgeNode(Node):
             self._wall0 = now
             self._sim0 = self.env.time
         self._publish_state()
+        self._report(now)
+
+    def _advance_lockstep(self) -> None:
+        """One period Δt (module doc, "Lockstep"), when the wall schedule has reached it and the
+        awaited command is in (or the wait timed out)."""
+        now = time.monotonic()
+        ideal = self._sim0 + (now - self._wall0) * self.rtf_target
+        period = self._period_steps * self.env.timestep
+        if ideal - self.env.time < 0.5 * period or self._awaiting_command(now):
+            return
+        h = self.env.timestep
+        for _ in range(self._period_steps):
+            self.env.step()
+            if self.pub_image and self.env.time + 0.5 * h >= self._next_camera:
+                self._publish_images()
+                self._next_camera += 1.0 / self.camera_rate
+        if ideal - self.env.time > self.max_catch_up:  # behind: slow down instead of racing later
+            self._wall0 = now
+            self._sim0 = self.env.time
+        self._publish_state()
+        self._published = self.env.time
+        self._published_wall = time.monotonic()
+        self._report(now)
+
+    def _report(self, now: float) -> None:
         if now - self._report_wall >= self.report_period:
             rtf = (self.env.time - self._report_sim) / (now - self._report_wall)
+            lockstep = f", lockstep waits timed out {self.lockstep_timeouts}" if self.lockstep else ""
             self.get_logger().info(
-                f"real-time factor {rtf:.2f} (sim t={self.env.time:.1f} s), commands accepted {self.accepted}, refused {self.refused}"
+                f"real-time factor {rtf:.2f} (sim t={self.env.time:.1f} s), commands accepted {self.accepted}, "
+                f"refused {self.refused}{lockstep}"
             )
             self._report_wall = now
             self._report_sim = self.env.time

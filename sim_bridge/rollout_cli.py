@@ -210,17 +210,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
+def spec_from_args(args: argparse.Namespace) -> RolloutSpec:
+    """The spec of parsed `add_arguments` flags (ValueError on a bad combination or override)."""
+    if args.policy == SCRIPTED and args.checkpoint:
+        raise ValueError("give either a CHECKPOINT or --policy scripted, not both")
+    spec = RolloutSpec(task=args.task, policy=args.policy, checkpoint=args.checkpoint,
+                       zero_latency=args.zero_latency, fixed_latency_s=args.latency,
+                       replan_period=args.replan_period,
+                       episode_time=args.episode_time, device=args.device,
+                       state_delay_s=args.state_delay, command_delay_s=args.command_delay,
+                       controller_overrides=tuple(args.controller_overrides))  # fmt: skip
+    build_controller_config(spec)  # a bad override fails here, before any worker starts
+    return spec
+
+
 def run(args: argparse.Namespace) -> int:
     try:
-        if args.policy == SCRIPTED and args.checkpoint:
-            raise ValueError("give either a CHECKPOINT or --policy scripted, not both")
-        spec = RolloutSpec(task=args.task, policy=args.policy, checkpoint=args.checkpoint,
-                           zero_latency=args.zero_latency, fixed_latency_s=args.latency,
-                           replan_period=args.replan_period,
-                           episode_time=args.episode_time, device=args.device,
-                           state_delay_s=args.state_delay, command_delay_s=args.command_delay,
-                           controller_overrides=tuple(args.controller_overrides))  # fmt: skip
-        build_controller_config(spec)  # a bad override fails here, before any worker starts
+        spec = spec_from_args(args)
         seeds = eval_seeds(args.seed, args.episodes)
         if args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")

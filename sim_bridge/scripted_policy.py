@@ -216,7 +216,9 @@ class ScriptedPolicy:
 
     def finished(self, obs: Mapping[str, np.ndarray]) -> bool:
         """Whether the script has ended by ``obs["time"]`` (False before the first plan)."""
-        return self._t0 is not None and self.cursor.finished(self.step_of(float(obs["time"])))
+        # Snapped onto the grid as in `plan`: sim time summed over physics steps drifts below
+        # the plan's last step (44.9999992 for 45), which would run one step past the script.
+        return self._t0 is not None and self.cursor.finished(round(self.step_of(float(obs["time"])), 6))
 
     def plan(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """(horizon, 20) actions in the base frame of ``obs``: action i = the target for

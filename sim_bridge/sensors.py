@@ -68,5 +68,14 @@ class HandWrench:
             if in1:
                 f_world, t_world = -f_world, -t_world
             force += f_world
-            torque += np.cross(contact.pos - p_ee, f_world) + t_world
+            torque += _cross3(contact.pos - p_ee, f_world) + t_world
         return rot.T @ force, rot.T @ torque
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b for two 3-vectors: np.cross's products and differences in its order (the same
+    bits), without its axis handling, which cost ~30 µs a call: this runs for every hand contact
+    twice per control cycle (with np.cross: ~7 % of a closed-loop episode's CPU time)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))

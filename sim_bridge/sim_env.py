@@ -27,11 +27,10 @@ import numpy as np
 
 from mof_core import robot_model as rm
 from sim_bridge.actuation import ActuationGains, JointCommand, JointVelocityActuation
-from sim_bridge.ik import site_pose
 from sim_bridge.model import SimModelConfig, compile_spec, load_robot_spec
 from sim_bridge.sensors import HandWrench
 from sim_bridge.tasks import make_task
-from sim_bridge.tasks.base import Task, body_pose, invert_pose, set_finger_opening
+from sim_bridge.tasks.base import Task, body_pose, invert_pose, set_finger_opening, site_pose_world
 
 __all__ = ["SimEnv", "invert_pose", "make_task"]
 
@@ -63,7 +62,6 @@ class SimEnv:
 
             self._renderer = CameraRenderer(self.model, self.config.cameras, self.config.image_size)
         self._base_id = self.model.body("base").id
-        self._ee_sites = {side: self.model.site(ee.name).id for side, ee in rm.EE_FRAMES.items()}
         self._joint_qpos = np.array([self.model.joint(j).qposadr[0] for j in rm.ACTUATED_JOINTS])
         self._all_joints = rm.ACTUATED_JOINTS + rm.WHEEL_JOINTS + rm.GRIPPER_JOINTS
         self._all_qpos = np.array([self.model.joint(j).qposadr[0] for j in self._all_joints])
@@ -133,7 +131,7 @@ class SimEnv:
         return t
 
     def ee_pose_world(self, side: str) -> np.ndarray:
-        return site_pose(self.data, self._ee_sites[side])
+        return site_pose_world(self.model, self.data, rm.EE_FRAMES[side].name)
 
     def ee_pose_base(self, side: str) -> np.ndarray:
         return invert_pose(self.base_pose()) @ self.ee_pose_world(side)

@@ -299,6 +299,23 @@ class _UnetWeights(TypedDict):
 
 _Expert = TypeVar("_Expert", bound=nn.Module)
 
+#: Bumped whenever any module anywhere registers a submodule or a parameter (torch's global
+#: registration hooks: ``setattr``, ``add_module``, ``register_parameter``). While it is unchanged,
+#: the experts' modules that hold parameters are the ones listed last time, so the cache check
+#: (every step) reads their parameters from that list instead of walking the module tree with
+#: ``parameters()``, which took a fifth of a chunk's CPU time (the main job's 4-expert U-Net
+#: policy, one thread: 191 → 152 and 88 → 70 ms a chunk without it, two interleaved runs on a
+#: loaded 2-core machine).
+_registrations = [0]
+
+
+def _count_registration(*_args: object) -> None:
+    _registrations[0] += 1
+
+
+nn.modules.module.register_module_module_registration_hook(_count_registration)
+nn.modules.module.register_module_parameter_registration_hook(_count_registration)
+
 
 class _StackedExperts(Generic[_Expert]):
     """The cache and the one-copy binding shared by `StackedUnet1D` and `StackedDiT`."""
@@ -311,6 +328,9 @@ class _StackedExperts(Generic[_Expert]):
         self._cache_key: tuple[tuple[int, torch.dtype], ...] | None = None
         self._weights: Any = None
         self._stacked: list[torch.Tensor] = []
+        #: the experts' modules with parameters, as of registration count ``_modules_at`` (`_param_key`)
+        self._modules: list[nn.Module] | None = None
+        self._modules_at = -1
 
     def __deepcopy__(self, memo: dict[int, object]) -> Any:
         # a copied policy (EMA) gets an executor over its own copied experts, without the cache
@@ -322,8 +342,14 @@ class _StackedExperts(Generic[_Expert]):
 
     def _param_key(self) -> tuple[tuple[int, torch.dtype], ...]:
         # aliased storage: in-place updates are seen without a rebuild; only a replaced storage
-        # (new address) or dtype needs one
-        return tuple((p.data_ptr(), p.dtype) for m in self.experts for p in m.parameters())
+        # (new address) or dtype needs one. The module list is re-read only after a submodule or
+        # parameter was registered somewhere; each module's parameters are read live from its
+        # ``_parameters``, so a replaced Parameter object is seen however it was put there (a
+        # meta build, or ``Module.to`` with overwritten parameters, write the dict directly).
+        if self._modules is None or self._modules_at != _registrations[0]:
+            self._modules = [mod for m in self.experts for mod in m.modules() if mod._parameters]
+            self._modules_at = _registrations[0]
+        return tuple((p.data_ptr(), p.dtype) for mod in self._modules for p in mod._parameters.values() if p is not None)
 
     def _build(self, src: _Source) -> Any:
         raise NotImplementedError

@@ -327,8 +327,8 @@ class MoFPolicy(nn.Module):
         module's train/eval mode; `generator` seeds the initial noise."""
         ops = self._require_ops()
         was_training = self.training
-        # Already all in eval mode (a loaded policy): nothing to switch. Switching the ~600
-        # modules there and back cost ~4 ms a chunk, measured in `mof rollout`.
+        # Already all in eval mode (a loaded policy): nothing to switch. Switching every module
+        # there and back cost ~4 ms a chunk (the main job's policy: 623 modules).
         if not was_training and not any(m.training for m in self.modules()):
             with torch.no_grad():
                 return self._predict(obs, ops, generator, execution)

@@ -73,6 +73,37 @@ def test_cached_weights_follow_parameter_updates() -> None:
         assert (again - loop_unet(nets, x, 3, c)).abs().max() <= 1e-4
 
 
+def test_cached_weights_follow_replaced_parameters_and_modules() -> None:
+    """The cache check reads a stored module list (not the module tree) between registrations:
+    a new Parameter object (by ``setattr`` or written into ``_parameters``), a new submodule,
+    ``load_state_dict(assign=True)`` and a replaced ``.data`` must each still be seen."""
+    nets = experts(2)
+    donor = experts(2, seed=1)
+    stacked = StackedUnet1D(nets)
+    x, c = torch.randn(2, 1, 8, 20), torch.randn(2, 1, 24)
+
+    def follows_loop() -> None:
+        out = stacked(x, 3, c)
+        assert (out - loop_unet(nets, x, 3, c)).abs().max() <= 1e-4
+
+    with torch.no_grad():
+        follows_loop()
+        conv = nets[0].final_conv[1]
+        conv.weight = nn.Parameter(conv.weight.detach() + 0.5)  # a new Parameter object
+        follows_loop()
+        nets[1].final_conv[1] = donor[1].final_conv[1]  # a new submodule
+        follows_loop()
+        nets[0].load_state_dict(donor[0].state_dict(), assign=True)  # new Parameters everywhere
+        follows_loop()
+        bias = nets[1].final_conv[1].bias
+        bias.data = bias.detach() - 1.0  # same Parameter, new storage
+        follows_loop()
+        # written into the dict, no hook runs (what Module.to does with overwritten parameters)
+        norm = nets[0].final_conv[0].block[1]
+        norm._parameters["weight"] = nn.Parameter(norm.weight.detach() * 2.0)
+        follows_loop()
+
+
 def test_gradients_equal_the_loop_gradients() -> None:
     nets = experts(3)
     stacked = StackedUnet1D(nets)

@@ -402,3 +402,29 @@ def test_a_policy_with_objects_refuses_an_observation_without_them() -> None:
         cfg.replace(objects=("tray", "tray"))
     assert "base_pose" in preset("real").obs_keys  # odometry aligns a two-step history
     assert "base_pose" not in preset("real", n_obs_steps=1).obs_keys
+
+
+def test_inference_runs_in_eval_mode_whatever_the_modules_modes_and_restores_the_roots() -> None:
+    """predict_action samples in eval mode and leaves every module in the root's mode of before
+    the call — also when only a submodule was left in training mode (the skip for a policy that
+    is all in eval mode must not miss it)."""
+    cfg = preset("tiny")
+    policy = perturb_(ready(cfg), std=0.3, seed=2)
+    obs = obs_of(make_batch(cfg, 2))
+    seen: list[bool] = []
+    policy.router.register_forward_pre_hook(lambda module, args: seen.append(module.training))
+
+    def sample() -> torch.Tensor:
+        seen.clear()
+        out = policy.predict_action(obs, generator=torch.Generator().manual_seed(5)).actions
+        assert seen and not any(seen)  # the router ran in eval mode at every step
+        return out
+
+    policy.eval()
+    reference = sample()
+    assert not any(m.training for m in policy.modules())
+    policy.train()
+    assert torch.equal(sample(), reference) and all(m.training for m in policy.modules())
+    policy.eval()
+    policy.router.train()  # a submodule left in training mode under an eval root
+    assert torch.equal(sample(), reference) and not any(m.training for m in policy.modules())

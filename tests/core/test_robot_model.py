@@ -127,6 +127,26 @@ def test_joint_groups_and_limits() -> None:
     assert set(rm.HOME_POSITIONS) == set(rm.ACTUATED_JOINTS)
 
 
+def test_home_pose_is_where_its_doc_says() -> None:
+    """HOME_POSITIONS, by the Pinocchio model's forward kinematics in the base frame: tool centres
+    at (0.5, ±0.22, 0.92) m pointing down (R = diag(1, -1, -1)), shoulders 0.17 m ahead, 1.22 m high."""
+    import pinocchio as pin
+
+    model = rm.build_pinocchio_model()
+    data = model.createData()
+    q = pin.neutral(model)
+    for name, value in rm.HOME_POSITIONS.items():
+        q[model.joints[model.getJointId(name)].idx_q] = value
+    pin.framesForwardKinematics(model, data, q)
+    base = data.oMf[model.getFrameId("base")]
+    for side, y in (("left", 0.22), ("right", -0.22)):
+        ee = base.actInv(data.oMf[model.getFrameId(rm.EE_FRAMES[side].name)])
+        np.testing.assert_allclose(ee.translation, [0.5, y, 0.92], atol=1e-3)
+        np.testing.assert_allclose(ee.rotation, np.diag([1.0, -1.0, -1.0]), atol=1e-3)
+        shoulder = base.actInv(data.oMf[model.getFrameId(f"link_{side}_arm_0")])
+        np.testing.assert_allclose(shoulder.translation, [0.17, y, 1.22], atol=5e-3)
+
+
 def test_wheel_geometry_is_read_off_the_model() -> None:
     radius, separation = rm.wheel_geometry_from_model()
     assert radius == pytest.approx(rm.WHEEL_RADIUS, abs=1e-6)

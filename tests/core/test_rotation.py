@@ -72,6 +72,13 @@ def test_axis_angle_agrees_with_scipy(v: np.ndarray) -> None:
     assert (np.linalg.norm(back, axis=-1) <= np.pi + 1e-9).all()
 
 
+def test_axis_angle_keeps_the_axis_just_below_pi() -> None:
+    """Just below π the quaternion's w is ~0: the log keeps the axis' sign and the angle."""
+    for axis in ([0.0, 0.0, -1.0], [1.0, -2.0, 3.0]):
+        v = (np.pi - 1e-6) * np.asarray(axis) / np.linalg.norm(axis)
+        np.testing.assert_allclose(rot.matrix_to_axis_angle(Rotation.from_rotvec(v).as_matrix()), v, atol=1e-6)
+
+
 def test_axis_angle_small_angles_are_smooth() -> None:
     v = np.array([[0.0, 0.0, 0.0], [1e-9, -2e-9, 3e-9], [1e-5, 0.0, 0.0]])
     np.testing.assert_allclose(rot.axis_angle_to_matrix(v), Rotation.from_rotvec(v).as_matrix(), atol=1e-14)

@@ -158,16 +158,12 @@ def test_three_processes_close_the_loop_and_a_dead_policy_leaves_the_controller_
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="open defect (issue 'The loop must be able to succeed'): in-process the scripted policy solves "
-    "lift_tray 20/20 through the same controller, also with 50 ms transport delays; through the three "
-    "processes on a loaded machine 1 of 3 episodes succeeded after the reset and latency fixes (docs/loop.md, "
-    "Known limits); the remaining cause is not found",
-)
 def test_the_scripted_policy_solves_lift_tray_through_the_three_processes(ros_env: dict[str, str],
                                                                           tmp_path: Path) -> None:
-    """``mof sim --task lift_tray --policy scripted --episodes 1``: success, no guard latch (real limits)."""
+    """``mof sim --task lift_tray --policy scripted --episodes 1``: success, no guard latch (real limits).
+
+    It failed on a loaded machine until the simulator ran in lockstep with the controller (each
+    command applied over its own control period, docs/sim.md; docs/loop.md, "Known limits")."""
     import json
     import subprocess
     import sys

@@ -200,3 +200,65 @@ def test_stamps_never_go_back_at_a_whole_second() -> None:
         t += 0.002
         assert stamp_parts(t) > previous
         previous = stamp_parts(t)
+
+
+def test_lockstep_applies_each_command_over_its_own_period(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """In lockstep (config/sim_bridge.yaml) a controller that answers every /clock late — here
+    30 ms of wall time, three state periods — still has each command act over exactly one period:
+    every tick advances 10 ms of sim time, and the head moves by Σ v Δt of the commands it was
+    sent. Free-running, the sim would step on for the 30 ms and apply each command about three
+    times as long (the cause of the three-process lift_tray failures, docs/loop.md)."""
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+
+    from mof_core import robot_model as rm
+
+    names = list(rm.COMMAND_JOINTS)
+    head = names.index("head_0")
+    # the first n_sync answers are zeros: the probe starts behind the free-running clock and
+    # catches up while the simulator waits (answers to older clocks are superseded unapplied)
+    period, speed, n_sync, n_pattern, n_settle = 0.01, 0.4, 20, 100, 40
+    cmd = [executable("sim_bridge_node"), "--ros-args", "--params-file", "config/sim_bridge.yaml", "-p", "low_dim:=true"]
+    with processes(cmd, env=ros_env, log_dir=tmp_path / "logs"):
+        wait_for_nodes(ros_domain_id, ["sim_bridge_node"], timeout=60)
+        with RosProbe(ros_domain_id, "lockstep_probe") as probe:
+            node, executor = probe.node, probe.executor
+            pub = node.create_publisher(JointState, "/wbc/joint_command", 10)
+            heads: list[tuple[float, float]] = []
+            node.create_subscription(
+                JointState, "/joint_states",
+                lambda m: heads.append((_seconds(m.header.stamp), float(m.position[list(m.name).index("head_0")]))), 10,
+            )  # fmt: skip
+            answered: list[tuple[float, float]] = []  # (stamp, head velocity) of every command sent
+
+            def answer(msg) -> None:  # type: ignore[no-untyped-def]
+                """A slow controller: the command for this clock, 30 ms (wall) after it came."""
+                time.sleep(0.03)
+                k = len(answered)
+                velocity = np.zeros(len(names))
+                if n_sync <= k < n_sync + n_pattern and k % 5 == 0:
+                    velocity[head] = speed
+                command = _command(names, velocity, np.zeros(len(names)))
+                command.header.stamp = msg.clock
+                pub.publish(command)
+                answered.append((_seconds(msg.clock), float(velocity[head])))
+
+            node.create_subscription(Clock, "/clock", answer, 1)  # the newest clock, as a timer on it
+            deadline = time.monotonic() + 120  # liveness only
+            while len(answered) < n_sync + n_pattern + n_settle:
+                assert time.monotonic() < deadline, f"{len(answered)} commands sent\n{read_logs(tmp_path / 'logs')}"
+                executor.spin_once(timeout_sec=0.05)
+    stamps = np.array([s for s, _ in answered])
+    # Once the probe follows the clock, every tick is one period (free-running: ~3 periods).
+    steps = np.diff(stamps[n_sync:])
+    assert np.allclose(steps, period, atol=1e-6), np.round(steps[np.abs(steps - period) > 1e-6], 4)
+    # Each command acted over its own period: the head moved Σ v Δt (free-running: ~3× as far).
+    before = [q for s, q in heads if s <= stamps[n_sync] + 1e-6]  # the state the first velocity started from
+    settled = stamps[n_sync + n_pattern] + 0.2  # the last velocity command and 0.2 s of zeros after it
+    after = [q for s, q in heads if s >= settled]
+    assert before and after, (len(heads), stamps[n_sync], settled, heads[-1][0])
+    expected = sum(v for _, v in answered) * period
+    moved = after[-1] - before[-1]
+    print(f"head moved {moved:.4f} rad for Σ v Δt = {expected:.4f} rad over {stamps[-1] - stamps[n_sync]:.2f} s of sim time")
+    assert abs(moved - expected) < 0.05 * expected, (moved, expected)
+    assert "Traceback" not in read_logs(tmp_path / "logs")

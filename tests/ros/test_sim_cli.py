@@ -201,8 +201,12 @@ def test_a_scripted_run_on_the_exported_domain_counts_what_the_recording_shows(
     # a clean stop: no "exception was never retrieved" in this process or a node
     assert NOISE not in err and not any(NOISE in text for text in logs.values())
     assert "Traceback" not in err + "".join(logs.values())
-    # no chunk planned on the clock before a reset reached the controller
-    assert "in the future" not in logs["controller_node"]
+    # chunks planned on the clock before a reset are dropped by the policy (a recorded main-job run
+    # once had 77 refused after its resets); one already in flight when the clock rewinds can still
+    # arrive, and the controller refuses it: at most that one per reset (the first reason in a CI
+    # run: "chunk stamped 7.010 s in the future", with a wrench from before the rewind)
+    future = [line for line in logs["controller_node"].splitlines() if "chunk stamped" in line and "in the future" in line]
+    assert len(future) <= result["episodes"] - 1, future
 
 
 def test_a_sigkilled_mof_sim_leaves_no_node_running(ros_env: dict[str, str], ros_domain_id: int,

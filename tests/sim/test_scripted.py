@@ -1,6 +1,6 @@
-"""sim_bridge.scripted: interpolation math, the 20-D action layout, and that the recorded
-action of each step is the target the tracked robot is at then (action i ↔ time t_i), one step
-per action period of sim time."""
+"""sim_bridge.scripted: interpolation math, the 20-D action layout, and what a demonstration
+records when the scripted policy is executed by the controller (`ClosedLoop`, as `mof demos`):
+the whole plan, one step per action period of sim time."""
 
 from __future__ import annotations
 
@@ -13,7 +13,9 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from mof_core.action_space import ActionLayout
-from sim_bridge.scripted import ACTION_DT, ScriptedDemo, Waypoint, interpolate_pose, make_action, min_jerk
+from sim_bridge.closed_loop import ClosedLoop, ClosedLoopConfig
+from sim_bridge.scripted import ACTION_DT, Waypoint, interpolate_pose, make_action, min_jerk
+from sim_bridge.scripted_policy import ScriptedPolicy
 
 
 def test_min_jerk_profile() -> None:
@@ -57,28 +59,31 @@ def test_waypoint_validation() -> None:
 
 
 @pytest.mark.parametrize("task", ["lift_tray", "serving"])
-def test_recorded_actions_are_the_targets_of_their_own_step(task, make_env) -> None:  # type: ignore[no-untyped-def]
+def test_a_recorded_demonstration_is_the_whole_plan_one_step_per_action_period(task, make_env) -> None:  # type: ignore[no-untyped-def]
+    """What `mof demos` records (the scripted policy executed by the controller until the script
+    ends): one step per action period of sim time, every step of the plan and no more, every key
+    on every step, clean targets. That each action is where the tool centre arrives is checked in
+    test_closed_loop (lift_tray) and test_demos_cli (serving, the base driving)."""
     env = make_env(task)
-    env.reset(seed=2)
-    t_start = env.time
-    record = ScriptedDemo(env).run(seed=2, record=True, images=False)
-    ep = record.arrays()
-    n = record.length
-    # One recorded step per action period of simulated time, and the whole plan recorded.
-    assert env.time - t_start == pytest.approx(n * ACTION_DT, abs=1e-6)
+    policy = ScriptedPolicy(task, action_dt=ACTION_DT)
+    config = ClosedLoopConfig(action_dt=ACTION_DT, zero_latency=True, stop_on_success=False, stop_when_finished=True,
+                              record=True)  # fmt: skip
+    result = ClosedLoop(task, policy, config, env=env).run_episode(2)
+    assert result.success and not result.guard_latched, result.to_dict()
+    ep = result.arrays()
+    n = ep["action"].shape[0]
+    # One recorded step per action period of simulated time, and the whole plan recorded: the
+    # script ends on step n, not on step n - 1.
+    assert result.duration_s == pytest.approx(n * ACTION_DT, abs=1e-6)
+    assert policy.cursor.finished(n) and not policy.cursor.finished(n - 1)
     assert 0.8 * env.task.time_limit <= n * ACTION_DT <= env.task.time_limit
-    assert record.peak_wrist_force > 0.5  # the hands carry something: the sensor is read
+    assert result.peak_wrist_force_n > 0.5  # the hands carry something: the sensor is read
     assert {k: v.shape[0] for k, v in ep.items()} == dict.fromkeys(ep, n)
     assert ep["action"].shape == (n, 20) and ep["ee_left"].shape == (n, 4, 4) and ep["joint_pos"].shape == (n, 22)
     assert all(ep[f"objects/{name}"].shape == (n, 4, 4) for name in env.task.objects)
-    # Achieved tool-centre position in the odometry frame at step k vs the target for t_k.
-    errors = []
-    for k in range(n):
-        achieved = ep["base_pose"][k] @ ep["ee_left"][k]
-        errors.append(np.linalg.norm(achieved[:3, 3] - ep["action"][k, 0:3]))
-        achieved = ep["base_pose"][k] @ ep["ee_right"][k]
-        errors.append(np.linalg.norm(achieved[:3, 3] - ep["action"][k, 9:12]))
-    assert np.median(errors) < 0.01 and np.percentile(errors, 95) < 0.03, (np.median(errors), max(errors))
-    # Rotation columns of the actions are orthonormal (clean targets).
-    c1, c2 = ep["action"][:, 3:6], ep["action"][:, 6:9]
-    assert np.allclose(np.linalg.norm(c1, axis=1), 1, atol=1e-5) and np.allclose((c1 * c2).sum(1), 0, atol=1e-5)
+    # Rotation columns of the actions are orthonormal (clean targets, also after the move from
+    # the base frame of their chunk into the odometry frame).
+    for arm in ActionLayout.bimanual().arms:
+        c1, c2 = ep["action"][:, arm.rot_col1], ep["action"][:, arm.rot_col2]
+        assert np.allclose(np.linalg.norm(c1, axis=1), 1, atol=1e-5) and np.allclose(np.linalg.norm(c2, axis=1), 1, atol=1e-5)
+        assert np.allclose((c1 * c2).sum(1), 0, atol=1e-5), arm

@@ -5,16 +5,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_bridge.scripted import ScriptedDemo
+from sim_bridge.closed_loop import ClosedLoop, ClosedLoopConfig
+from sim_bridge.scripted import ACTION_DT
+from sim_bridge.scripted_policy import ScriptedPolicy
 
 
 def test_wrench_is_zero_in_free_space_and_weighs_the_lifted_tray(make_env) -> None:
     env = make_env("lift_tray")
     obs = env.reset(seed=4)
     assert np.allclose(obs["wrench_left"], 0.0) and np.allclose(obs["wrench_right"], 0.0)
-    record = ScriptedDemo(env).run(seed=4, record=False)
-    assert record.success
-    env.step(None, 0.5)  # hold the tray still
+    # The scripted demonstration, executed by the controller to the end of its plan (tray lifted).
+    config = ClosedLoopConfig(action_dt=ACTION_DT, zero_latency=True, stop_on_success=False, stop_when_finished=True)
+    result = ClosedLoop("lift_tray", ScriptedPolicy("lift_tray", action_dt=ACTION_DT), config, env=env).run_episode(4)
+    assert result.success, result.to_dict()
+    env.step(None, 0.5)  # hold the tray still (the last command goes stale: the joints hold)
+    assert env.success()
     total = np.zeros(3)
     for side in ("left", "right"):
         f = env.observation(images=False)[f"wrench_{side}"][:3]

@@ -1,6 +1,7 @@
-"""Each task: its success check holds after the scripted demonstration and not after a
-do-nothing rollout; randomization is seeded and varies; evaluation seeds are held out; its
-objects are bodies with meaningful poses; its phases read only a WorldView."""
+"""Each task: its success check holds after the scripted demonstration (executed by the
+controller, as `mof demos` does) and not after a do-nothing rollout; randomization is seeded
+and varies; evaluation seeds are held out; its objects are bodies with meaningful poses; its
+phases read only a WorldView."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ import numpy as np
 import pytest
 
 from sim_bridge.actuation import JointCommand
-from sim_bridge.scripted import ScriptedDemo
+from sim_bridge.closed_loop import ClosedLoop, ClosedLoopConfig
+from sim_bridge.scripted import ACTION_DT
+from sim_bridge.scripted_policy import ScriptedPolicy
 from sim_bridge.tasks import EVAL_SEEDS, TASKS, TRAIN_SEEDS, is_eval_seed
 from sim_bridge.tasks.plan import ObservationView
 
@@ -18,11 +21,12 @@ SEEDS = {"lift_tray": (3, 11), "serving": (5,), "pouring": (7,)}
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_scripted_demo_succeeds_and_doing_nothing_fails(task, make_env) -> None:  # type: ignore[no-untyped-def]
     env = make_env(task)
-    demo = ScriptedDemo(env)
+    config = ClosedLoopConfig(action_dt=ACTION_DT, zero_latency=True, stop_on_success=False, stop_when_finished=True)
+    demo = ClosedLoop(task, ScriptedPolicy(task, action_dt=ACTION_DT), config, env=env)
     for seed in SEEDS.get(task, (1,)):
-        record = demo.run(seed, record=False)
-        assert record.success, f"{task} seed {seed}: scripted demo failed"
-        assert env.success()
+        result = demo.run_episode(seed)
+        assert result.success, f"{task} seed {seed}: scripted demo failed: {result.to_dict()}"
+        assert env.success()  # still so at the end of the plan
     env.reset(SEEDS.get(task, (1,))[0])
     hold = JointCommand.hold(env.task.initial_gripper)
     for _ in range(int(env.task.time_limit / 0.1)):
