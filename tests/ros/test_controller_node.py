@@ -225,10 +225,11 @@ def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros
     """A 40 MB ActionChunk (10 M float32 actions) arrives while the node tracks: it is refused by
     its size before any conversion, and the 100 Hz timer keeps publishing, counted in the sim time
     of the commands' stamps, against a 1 s window just before it in the same run (on a loaded
-    machine the node misses cycles anyway): over the 1 s of /clock after the chunk, the largest gap
-    between commands exceeds the baseline's by at most 0.5 s and at least a quarter as many
-    commands go out. What remains is the transport: receiving 48 MB over loopback DDS on two loaded cores
-    takes a few hundred ms of the machine before any callback runs."""
+    machine the node misses cycles anyway): from the chunk's publication to 0.5 s of /clock after
+    its refusal, the largest gap between commands exceeds the baseline's by at most 0.5 s and at
+    least a quarter as many commands per tick go out. What remains is the transport: receiving
+    48 MB over loopback DDS on two loaded cores takes a few hundred ms of the machine before any
+    callback runs."""
     import array
 
     from mof_msgs.msg import ActionChunk
@@ -241,7 +242,7 @@ def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros
         wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)
         with RosProbe(ros_domain_id, "controller_probe") as probe:
             bench = SensorBench(probe, logs, t0=200.0)
-            status, tick = bench.status, bench.tick
+            tick = bench.tick
             bench.wait_for("idle")
             layout = ActionLayout.bimanual()
             bench.pub["chunk"].publish(bench.home_chunk())
@@ -271,14 +272,19 @@ def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros
             huge.actions = values
             bench.pub["chunk"].publish(huge)
             start = bench.t
-            tick(100)
+            # the refusal is reported when the 48 MB have crossed loopback, which on a loaded
+            # machine can take longer than the baseline's second (a CI run saw none within it):
+            # the window runs from the publication to 0.5 s of /clock after the refusal
+            refused = bench.wait_for("holding", "too large", seconds=120.0)
+            tick(50)
             gap, count = window_after(start)
-            figures = f"largest command gap {gap:.3f} s ({base_gap:.3f} s before), {count} commands ({base_count} before)"
+            ticks = round((bench.t - start) / 0.01)
+            figures = (f"largest command gap {gap:.3f} s ({base_gap:.3f} s before), {count} commands in {ticks} "
+                       f"ticks ({base_count} in 100 before)")  # fmt: skip
             assert gap <= base_gap + 0.5 + 1e-6, figures
             # the count is the weaker sign (a loaded machine also drops cycles while 48 MB cross
             # loopback: 14 of 40 seen in a CI run with a 0.41 s largest gap); a stalled timer shows
             # as the gap above
-            assert count >= 0.25 * base_count, figures
-            refused = [s for s in status if "chunk refused" in s.reason]
-            assert refused and "too large" in refused[-1].reason, [s.reason for s in status[-3:]]
+            assert count >= 0.25 * base_count * ticks / 100, figures
+            assert "chunk refused" in refused.reason, refused.reason
     assert "Traceback" not in read_logs(logs)
