@@ -253,14 +253,7 @@ def test_the_scripted_demonstrator_runs_through_the_runner_on_the_live_state(pro
     planner = PlannerPolicy(scripted, scripted.layout, scripted.horizon, scripted.action_dt, env.task.objects)
     runner = PolicyRunner(planner, RunnerConfig(replan_period=1.6), proprio)
     assert runner.n_obs_steps == 1 and runner.objects == env.task.objects
-    for _ in range(30):
-        env.step(duration=0.01)
-        stamp = round(env.time * S)
-        names, q, _ = env.joint_state()
-        runner.add_joint_state(stamp, names, q)
-        runner.add_base_pose(stamp, env.base_pose())
-        objects = env.object_poses_base()
-        runner.add_objects(stamp, list(objects), np.stack(list(objects.values())))
+    _feed_sim(runner, env, 0.3)
     now = round(env.time * S)
     assert runner.due(now)
     chunk = runner.plan(now)
