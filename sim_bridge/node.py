@@ -259,16 +259,23 @@ class SimBridgeNode(Node):
         target = min(ideal, self.env.time + self.max_catch_up)
         h = self.env.timestep
         while self.env.time + 0.5 * h < target:
-            self.env.step()
-            if self.pub_image and self.env.time + 0.5 * h >= self._next_camera:
-                self._publish_images()
-                self._next_camera += 1.0 / self.camera_rate
-        # When the CPU falls behind, re-anchor so the simulation slows instead of racing later.
+            self._physics_step()
+        self._reanchor_if_behind(ideal, now)
+        self._publish_state()
+        self._report(now)
+
+    def _physics_step(self) -> None:
+        """One physics step, and the camera images when their period is due."""
+        self.env.step()
+        if self.pub_image and self.env.time + 0.5 * self.env.timestep >= self._next_camera:
+            self._publish_images()
+            self._next_camera += 1.0 / self.camera_rate
+
+    def _reanchor_if_behind(self, ideal: float, now: float) -> None:
+        """When the CPU falls behind, re-anchor so the simulation slows instead of racing later."""
         if ideal - self.env.time > self.max_catch_up:
             self._wall0 = now
             self._sim0 = self.env.time
-        self._publish_state()
-        self._report(now)
 
     def _advance_lockstep(self) -> None:
         """One period Δt (module doc, "Lockstep"), when the wall schedule has reached it and the
@@ -278,15 +285,9 @@ class SimBridgeNode(Node):
         period = self._period_steps * self.env.timestep
         if ideal - self.env.time < 0.5 * period or self._awaiting_command(now):
             return
-        h = self.env.timestep
         for _ in range(self._period_steps):
-            self.env.step()
-            if self.pub_image and self.env.time + 0.5 * h >= self._next_camera:
-                self._publish_images()
-                self._next_camera += 1.0 / self.camera_rate
-        if ideal - self.env.time > self.max_catch_up:  # behind: slow down instead of racing later
-            self._wall0 = now
-            self._sim0 = self.env.time
+            self._physics_step()
+        self._reanchor_if_behind(ideal, now)
         self._publish_state()
         self._published = self.env.time
         self._published_wall = time.monotonic()
