@@ -17,26 +17,28 @@ config/controller.yaml with ``--ros-args --params-file``. The timer runs on the 
 The node converts messages (mof_ros.messages) and calls the core; a message the converters refuse
 is reported to the core, which holds the robot and says why on /wbc/status.
 
-Threads: the 100 Hz timer (with /clock and the services, in the node's default callback group),
-the sensor subscriptions and the chunk subscription run in three mutually exclusive callback
-groups on a `MultiThreadedExecutor`, so converting an input never delays a control cycle; one
-lock makes each call into the core atomic. The chunk arrives serialized (``raw=True``) and is
-refused by its byte size before it is deserialized: a 40 MB chunk costs the time to take its
-bytes, not the 0.6 s of converting them. Python's garbage collector runs after each cycle's
-command is published, not inside a cycle (`mof_core.control.gc_policy.OutOfLoopCollector`).
+Threads: one. The timer, /clock, the subscriptions and the service run on a
+`SingleThreadedExecutor`, so every call into the core is atomic without a lock. Each input callback
+is a conversion of tens of µs, far inside the 10 ms period. Not rclpy's `MultiThreadedExecutor`:
+in Jazzy's rclpy (7.1.x) its spin loop re-submits callbacks that are queued but not yet running and
+does not wait while one is, a busy loop that holds the GIL against its own workers (ros2/rclpy#1452,
+fixed upstream by #1547 after 7.1). Measured here with it: the node at 83 % of a core, the commands
+of a lockstep simulator 9 ms late at the median and 56 ms at p90, a sixth of the ticks unanswered
+for the simulator's whole wait, a real-time factor of 0.13-0.17 on a quiet machine. The chunk
+arrives serialized (``raw=True``) and is refused by its byte size before it is deserialized: a
+40 MB chunk costs the time to take its bytes (one late cycle), not the 0.6 s of converting them.
+Python's garbage collector runs after each cycle's command is published, not inside a cycle
+(`mof_core.control.gc_policy.OutOfLoopCollector`).
 """
 
 from __future__ import annotations
 
 import re
 import sys
-import threading
 
 from geometry_msgs.msg import WrenchStamped
 from mof_msgs.msg import ActionChunk, ControllerStatus
 from nav_msgs.msg import Odometry
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.serialization import deserialize_message
@@ -66,20 +68,16 @@ class ControllerNode(Node):
         flat = declare_parameters(self, node_specs(NODE_NAME, ControllerConfig().to_flat(), "controller.yaml"))
         self.config = ControllerConfig.from_flat(flat)  # ValueError names a bad parameter
         self.controller = WholeBodyController(self.config)
-        # Every call into the core holds this lock; conversions happen outside it.
-        self._lock = threading.Lock()
         max_dim = max(layout.dim for layout in SUPPORTED_LAYOUTS)
         self._max_chunk_values = self.config.scheduler.max_horizon * max_dim
         self._max_chunk_bytes = 4 * self._max_chunk_values + _CHUNK_OVERHEAD_BYTES
         reliable = QoSProfile(depth=10)
-        chunks = MutuallyExclusiveCallbackGroup()
-        sensors = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(ActionChunk, "/mof/action_chunk", self._on_chunk_bytes, reliable, callback_group=chunks, raw=True)
+        self.create_subscription(ActionChunk, "/mof/action_chunk", self._on_chunk_bytes, reliable, raw=True)
         sensor_qos = qos_profile_sensor_data
-        self.create_subscription(JointState, "/joint_states", self._on_joint_states, sensor_qos, callback_group=sensors)
-        self.create_subscription(Odometry, "/odom", self._on_odom, sensor_qos, callback_group=sensors)
-        self.create_subscription(WrenchStamped, "/left_ee/wrench", self._on_left_wrench, sensor_qos, callback_group=sensors)
-        self.create_subscription(WrenchStamped, "/right_ee/wrench", self._on_right_wrench, sensor_qos, callback_group=sensors)
+        self.create_subscription(JointState, "/joint_states", self._on_joint_states, sensor_qos)
+        self.create_subscription(Odometry, "/odom", self._on_odom, sensor_qos)
+        self.create_subscription(WrenchStamped, "/left_ee/wrench", self._on_left_wrench, sensor_qos)
+        self.create_subscription(WrenchStamped, "/right_ee/wrench", self._on_right_wrench, sensor_qos)
         self.command_pub = self.create_publisher(JointState, "/wbc/joint_command", reliable)
         self.status_pub = self.create_publisher(ControllerStatus, "/wbc/status", reliable)
         self.create_service(Trigger, "/wbc/reset_guard", self._on_reset_guard)
@@ -101,8 +99,7 @@ class ControllerNode(Node):
 
     # ---------------------------------------------------------------------------- inputs
     def _refuse_chunk(self, reason: str) -> None:
-        with self._lock:
-            self.controller.input_fault("chunk", reason)
+        self.controller.input_fault("chunk", reason)
         self.get_logger().warn(f"action chunk refused: {reason}")
 
     def _on_chunk_bytes(self, serialized: bytes) -> None:
@@ -134,8 +131,7 @@ class ControllerNode(Node):
         except ValueError as exc:
             self._refuse_chunk(str(exc))
             return
-        with self._lock:
-            reason = self.controller.submit_chunk(chunk, self._now())
+        reason = self.controller.submit_chunk(chunk, self._now())
         if reason:
             self.get_logger().warn(f"action chunk refused: {reason}")
 
@@ -143,21 +139,17 @@ class ControllerNode(Node):
         try:
             data = messages.joint_state_from_msg(msg)
         except ValueError as exc:
-            with self._lock:
-                self.controller.input_fault("joint_states", str(exc))
+            self.controller.input_fault("joint_states", str(exc))
             return
-        with self._lock:
-            self.controller.set_joint_state(ns_to_seconds(data.stamp_ns), data.names, data.position)
+        self.controller.set_joint_state(ns_to_seconds(data.stamp_ns), data.names, data.position)
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
             data = messages.odometry_from_msg(msg)
         except ValueError as exc:
-            with self._lock:
-                self.controller.input_fault("odom", str(exc))
+            self.controller.input_fault("odom", str(exc))
             return
-        with self._lock:
-            self.controller.set_odom(ns_to_seconds(data.stamp_ns), data.pose)
+        self.controller.set_odom(ns_to_seconds(data.stamp_ns), data.pose)
 
     def _on_left_wrench(self, msg: WrenchStamped) -> None:
         self._on_wrench("left", msg)
@@ -169,20 +161,17 @@ class ControllerNode(Node):
         try:
             stamp_ns, wrench = messages.wrench_from_msg(msg)
         except ValueError as exc:
-            with self._lock:
-                self.controller.input_fault(f"{side}_wrench", str(exc))
+            self.controller.input_fault(f"{side}_wrench", str(exc))
             return
         expected = robot_model.EE_FRAMES[side].name
-        with self._lock:
-            if msg.header.frame_id not in (expected, ""):
-                self.controller.input_fault(f"{side}_wrench", f"frame_id {msg.header.frame_id!r}, expected {expected!r}")
-                return
-            self.controller.set_wrench(side, ns_to_seconds(stamp_ns), wrench[:3], wrench[3:])
+        if msg.header.frame_id not in (expected, ""):
+            self.controller.input_fault(f"{side}_wrench", f"frame_id {msg.header.frame_id!r}, expected {expected!r}")
+            return
+        self.controller.set_wrench(side, ns_to_seconds(stamp_ns), wrench[:3], wrench[3:])
 
     def _on_reset_guard(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        with self._lock:
-            was = self.controller.guard.latched
-            self.controller.reset_guard()
+        was = self.controller.guard.latched
+        self.controller.reset_guard()
         response.success = True
         response.message = "guard released" if was else "guard was not latched"
         self.get_logger().info(f"/wbc/reset_guard: {response.message}")
@@ -191,15 +180,14 @@ class ControllerNode(Node):
     # ---------------------------------------------------------------------------- cycle
     def _on_timer(self) -> None:
         now_msg = self.get_clock().now()
-        with self._lock:  # `step` overwrites one output object: read it before releasing
-            try:
-                out = self.controller.step(ns_to_seconds(now_msg.nanoseconds))
-            except Exception as exc:  # a bug must not leave the last velocities applied: hold
-                self.get_logger().error(f"controller step failed, holding: {type(exc).__name__}: {exc}")
-                out = self.controller.fail_safe(ns_to_seconds(now_msg.nanoseconds), f"internal error: {type(exc).__name__}: {exc}")
-            valid = out.command_valid
-            velocity = out.velocity.tolist()
-            position = [*out.position.tolist(), *out.gripper.tolist()]
+        try:
+            out = self.controller.step(ns_to_seconds(now_msg.nanoseconds))
+        except Exception as exc:  # a bug must not leave the last velocities applied: hold
+            self.get_logger().error(f"controller step failed, holding: {type(exc).__name__}: {exc}")
+            out = self.controller.fail_safe(ns_to_seconds(now_msg.nanoseconds), f"internal error: {type(exc).__name__}: {exc}")
+        valid = out.command_valid
+        velocity = out.velocity.tolist()
+        position = [*out.position.tolist(), *out.gripper.tolist()]
         if valid:  # before the first chunk there is no gripper command to hold
             cmd = self._command
             cmd.header.stamp = now_msg.to_msg()
@@ -239,8 +227,7 @@ class ControllerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    # Threads: control (timer, clock, services), sensors, chunks; one spare for the parameter services.
-    return run_node(ControllerNode, args, executor_factory=lambda: MultiThreadedExecutor(num_threads=4))
+    return run_node(ControllerNode, args)  # one thread: see the module doc
 
 
 if __name__ == "__main__":

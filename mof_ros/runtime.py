@@ -15,7 +15,6 @@ from __future__ import annotations
 import signal
 import sys
 import threading
-import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -27,7 +26,6 @@ if TYPE_CHECKING:  # pragma: no cover
 def run_node(
     make_node: Callable[[], Node],
     args: Sequence[str] | None = None,
-    executor_factory: Callable[[], Executor] | None = None,
 ) -> int:
     """Init rclpy, build the node, spin it until shutdown, and clean up.
 
@@ -66,7 +64,8 @@ def run_node(
         # a signal came while the node was being built (or a SIGTERM before rclpy's handler was in place)
         if not rclpy.ok() or terminated.is_set():
             raise ExternalShutdownException()
-        executor = executor_factory() if executor_factory is not None else SingleThreadedExecutor()
+        # one thread for every node (controller_node's module doc says why not rclpy's multi-threaded one)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -94,26 +93,9 @@ def run_node(
     return code
 
 
-def drain_executor(executor: Executor, timeout_sec: float = 5.0) -> None:
-    """Wait for callbacks still running on an executor's worker threads, and collect their results.
-
-    `spin` returns (a signal shut the context down) while a `MultiThreadedExecutor`'s workers may
-    still run callbacks; destroying the node under them makes them fail, and each failure is
-    printed at exit as "The following exception was never retrieved". rclpy's `Executor.shutdown`
-    does not wait for them (Jazzy), so this waits for the worker pool and retrieves each handler's
-    exception; those are shutdown races, not faults. A single-threaded executor has no workers.
-    """
-    pool = getattr(executor, "_executor", None)  # MultiThreadedExecutor's ThreadPoolExecutor (private)
-    handlers = list(getattr(executor, "_futures", ()))
+def drain_executor(executor: Executor) -> None:
+    """Stop the executor; a signal or an already closed context makes that a no-op."""
     try:
         executor.shutdown(timeout_sec=0)
     except Exception:  # an executor already shut down, or a context gone: nothing left to stop
         pass
-    if pool is not None:
-        pool.shutdown(wait=False)  # no new work; what is queued or running finishes
-    deadline = time.monotonic() + timeout_sec  # a callback stuck for longer is left to the exit
-    while any(not h.done() for h in handlers) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    for handler in handlers:
-        if handler.done():
-            handler.exception()  # marks it retrieved; a callback that raised after the stop

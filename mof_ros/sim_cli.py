@@ -171,7 +171,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="output dir for run.mcap, router_weights.png, logs "
                         "(default runs/sim/<task>-<time>)")
     parser.add_argument("--seed", type=int, default=None,
-                        help="seed of the first episode, then +1 (default: the sim's held-out evaluation range)")
+                        help="seed of the first episode, then +1 (default: the first held-out evaluation seed, "
+                        "1000000, as `mof rollout`: the two evaluate the same episodes)")
     parser.add_argument("--episode-time", type=float, default=0.0, help="sim seconds per episode (0: twice the task's scripted-demo length)")
     parser.add_argument("--replan-period", type=float, default=1.6, help="sim seconds between chunks (default 1.6)")
     parser.add_argument("--device", default="cpu", help="policy device: cpu or cuda")
@@ -219,7 +220,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if checkpoint is not None:
             cameras = checkpoint_cameras(checkpoint)
-        cfg = SimRunConfig(task=args.task, checkpoint=checkpoint, episodes=args.episodes, out_dir=out, seed=args.seed,
+        from sim_bridge.tasks import EVAL_SEEDS
+
+        # explicit seeds: the sim's own next-seed counter has already spent 1000000 on its boot reset
+        seed = args.seed if args.seed is not None else EVAL_SEEDS.start
+        cfg = SimRunConfig(task=args.task, checkpoint=checkpoint, episodes=args.episodes, out_dir=out, seed=seed,
                            episode_time=args.episode_time, device=args.device, replan_period=args.replan_period,
                            record=not args.no_record, policy_threads=args.policy_threads, cameras=cameras,
                            policy=args.policy)
