@@ -74,6 +74,12 @@ PLACE_PAST_EDGE = 0.2
 RAISED_Z = 1.05
 #: How long the presented plate is held still before the cup grasp is planned (s).
 SETTLE = 1.0
+#: How long the right hand rests on the grasp pose before its fingers close (s). A learned policy
+#: closes its fingers early: policies trained on demos with a 0.4 s rest closed while still 3-5 cm
+#: above the grasp, the pads landed on the cup's rim and the descending hand pressed cup and plate
+#: into the left hand until its wrist torque latched the guard (18 of 20 episodes). A longer rest
+#: puts an early closure where the hand already is.
+REST_BEFORE_CLOSE = 1.0
 
 
 class Serving(Task):
@@ -166,7 +172,8 @@ class Serving(Task):
             return [
                 Waypoint(1.6, None, above, (TAB_CLOSURE, 0.0)),
                 Waypoint(1.2, None, at, (TAB_CLOSURE, 0.0)),
-                Waypoint(0.4, None, at, (TAB_CLOSURE, 0.0)),  # come to rest before closing
+                # at rest on the grasp pose for REST_BEFORE_CLOSE before the fingers close
+                Waypoint(REST_BEFORE_CLOSE, None, at, (TAB_CLOSURE, 0.0)),
                 Waypoint(0.8, None, at, (TAB_CLOSURE, 1.0)),
                 Waypoint(1.2, None, lifted, (TAB_CLOSURE, 1.0)),
             ]
