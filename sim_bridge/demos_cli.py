@@ -103,23 +103,18 @@ def _run_seed(seed: int) -> tuple[dict[str, Any], dict[str, Any] | None]:
     return entry, (None if refused else result.arrays())
 
 
-def _episodes(spec: DemoSpec, seeds: list[int], workers: int) -> Iterator[tuple[dict[str, Any], dict[str, Any] | None]]:
-    """The episodes of ``seeds`` in seed order, run here (workers 1) or in a process pool."""
+def _close_inline_demo() -> None:
     global _DEMO
-    if workers == 1 or len(seeds) == 1:
-        _init_worker(spec)
-        try:
-            yield from (_run_seed(s) for s in seeds)
-        finally:
-            if _DEMO is not None:
-                _DEMO[0].env.close()
-                _DEMO = None
-        return
-    import multiprocessing
+    if _DEMO is not None:
+        _DEMO[0].env.close()
+        _DEMO = None
 
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(min(workers, len(seeds)), initializer=_init_worker, initargs=(spec,)) as pool:
-        yield from pool.imap(_run_seed, seeds)  # in order: the store's order does not depend on timing
+
+def _episodes(spec: DemoSpec, seeds: list[int], workers: int) -> Iterator[tuple[dict[str, Any], dict[str, Any] | None]]:
+    """The episodes of ``seeds`` in seed order (the store's order does not depend on timing)."""
+    from sim_bridge.seed_pool import map_seeds
+
+    return map_seeds(_init_worker, (spec,), _run_seed, seeds, workers, ordered=True, finalize=_close_inline_demo)
 
 
 def run(args: argparse.Namespace) -> int:

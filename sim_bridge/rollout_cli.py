@@ -121,8 +121,8 @@ def run_episodes(
     """Per-episode result dicts (`EpisodeResult.to_dict`), in seed order."""
     from tqdm import tqdm
 
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    from sim_bridge.seed_pool import map_seeds
+
     results: list[dict[str, Any]] = []
     bar = tqdm(total=len(seeds), desc=f"rollout {spec.task}", unit="ep", file=sys.stderr, disable=not progress)
 
@@ -134,15 +134,7 @@ def run_episodes(
             bar.update(1)
             bar.set_postfix(success=f"{sum(r['success'] for r in results)}/{len(results)}")
 
-    if workers == 1 or len(seeds) == 1:
-        _init_worker(spec)
-        collect(_run_seed(s) for s in seeds)
-    else:
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(workers, len(seeds)), initializer=_init_worker, initargs=(spec,)) as pool:
-            collect(pool.imap_unordered(_run_seed, seeds))
+    collect(map_seeds(_init_worker, (spec,), _run_seed, seeds, workers, ordered=False))
     bar.close()
     return sorted(results, key=lambda r: r["seed"])
 

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mof_core.config_keys import refuse_unknown_keys
 from mof_core.experiments.report import (
     RESULTS_FILE,
     bar_panel,
@@ -186,10 +187,7 @@ class ExperimentSettings:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ExperimentSettings:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown experiment settings {sorted(unknown)}; known: {sorted(known)}")
+        refuse_unknown_keys(d, cls)
         return cls(**d)
 
 

@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
 
 from mof_core.action_space import ActionLayout
+from mof_core.config_keys import refuse_unknown_keys
 from mof_core.diffusion_config import BETA_SCHEDULES as BETA_SCHEDULES  # re-exported: the diffusion
 from mof_core.diffusion_config import SchedulerConfig as SchedulerConfig  # layer owns them (old path works)
 from mof_core.frames import FRAME_NAMES
@@ -350,24 +351,16 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown PolicyConfig keys {sorted(unknown)}; known keys are {sorted(known)}")
+        refuse_unknown_keys(d, cls)
         d = dict(d)
         sub = {"unet": UnetConfig, "dit": DiTConfig, "pointcloud": PointCloudConfig, "scheduler": SchedulerConfig}
         for key, kind in sub.items():
             if key in d and isinstance(d[key], dict):
-                fields = {f.name for f in dataclasses.fields(kind)}
-                bad = set(d[key]) - fields
-                if bad:
-                    raise ValueError(f"unknown {key} keys {sorted(bad)}; known keys are {sorted(fields)}")
+                refuse_unknown_keys(d[key], kind, key)
                 d[key] = kind(**d[key])
         if "vision" in d and isinstance(d["vision"], dict):
             v = dict(d["vision"])
-            bad = set(v) - {f.name for f in dataclasses.fields(VisionConfig)}
-            if bad:
-                raise ValueError(f"unknown vision keys {sorted(bad)}")
+            refuse_unknown_keys(v, VisionConfig, "vision")
             v["cameras"] = tuple(
                 CameraConfig(name=c["name"], crop=None if c.get("crop", (76, 76)) is None else tuple(c.get("crop", (76, 76))),
                              resize=None if c.get("resize") is None else tuple(c["resize"]))

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mof_core.config_keys import refuse_unknown_keys
+
 #: = mof_core.normalizer.POSITION_SCALE_MODES (spelled out: importing the normalizer pulls in
 #: torch, and the config is read by commands that never need it; a test keeps the two equal)
 POSITION_SCALE_MODES = ("per_frame", "shared", "canonical")
@@ -108,10 +110,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown TrainConfig keys {sorted(unknown)}; known keys are {sorted(known)}")
+        refuse_unknown_keys(d, cls)
         d = dict(d)
         if "betas" in d:
             d["betas"] = tuple(d["betas"])
