@@ -97,9 +97,12 @@ def test_chunks_and_router_weights_flow(checkpoint: Path, ros_env: dict[str, str
     for chunk in chunks:
         assert chunk.horizon == policy.config.horizon and chunk.action_dim == 20 and chunk.dt == 0.2
         assert chunk.channel_names == tuple(policy.layout.channel_names) and chunk.frame_id == "base"
-    # one chunk per replan period of the observations' clock, stamped at the newest observation
+    # one chunk per replan period of the node's clock, stamped at the newest observation: a stamp
+    # lags its planning time by that observation's age, one sensor interval (20 ms nominal, 22 ms
+    # and more seen on a loaded machine) plus delivery, so the gaps are 0.8 s less up to that lag
+    # (a node that replanned at every 0.05 s check, or every 0.4 s, still fails)
     gaps = np.diff([c.stamp_ns for c in chunks[:3]]) / 1e9
-    assert np.all(gaps >= 0.8 - 0.02), gaps
+    assert np.all(gaps >= 0.8 - 0.1), gaps
     for arrival, chunk in listener.chunks:  # stamped at an observation: before it arrived (causality, not speed)
         assert arrival >= chunk.stamp_ns / 1e9
     stamps = {c.stamp_ns for c in chunks}

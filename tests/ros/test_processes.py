@@ -39,7 +39,10 @@ def test_a_held_domain_is_not_handed_out_twice(tmp_path: Path) -> None:
 
 def test_stop_process_interrupts_then_kills(tmp_path: Path) -> None:
     # each child says "ready" once its SIGINT disposition is in place (no sleep to "let it start")
-    polite = subprocess.Popen([sys.executable, "-c", "import time\ntry:\n print('ready', flush=True)\n time.sleep(60)\n"
+    # Python's own SIGINT handler set explicitly: a child inherits SIG_IGN for SIGINT when the suite
+    # runs as a background job of a non-interactive shell (`nohup … &`), and would then be killed
+    polite = subprocess.Popen([sys.executable, "-c", "import signal, time\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+                               "try:\n print('ready', flush=True)\n time.sleep(60)\n"
                                "except KeyboardInterrupt:\n raise SystemExit(0)"], stdout=subprocess.PIPE, text=True)
     stubborn = subprocess.Popen([sys.executable, "-c", "import signal, time, sys\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\nprint('ready', flush=True)\ntime.sleep(60)"],
                                 stdout=subprocess.PIPE, text=True)
