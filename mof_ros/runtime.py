@@ -19,7 +19,6 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rclpy.executors import Executor
     from rclpy.node import Node
 
 
@@ -79,7 +78,10 @@ def run_node(
             code = 0
     finally:
         if executor is not None:
-            drain_executor(executor)
+            try:
+                executor.shutdown(timeout_sec=0)
+            except Exception:  # an executor already shut down, or a context gone: nothing left to stop
+                pass
         if node is not None:
             node.destroy_node()
         if rclpy.ok():
@@ -92,10 +94,3 @@ def run_node(
         exit_without_teardown(code)
     return code
 
-
-def drain_executor(executor: Executor) -> None:
-    """Stop the executor; a signal or an already closed context makes that a no-op."""
-    try:
-        executor.shutdown(timeout_sec=0)
-    except Exception:  # an executor already shut down, or a context gone: nothing left to stop
-        pass
