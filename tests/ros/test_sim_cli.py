@@ -205,7 +205,10 @@ def test_a_scripted_run_on_the_exported_domain_counts_what_the_recording_shows(
     # once had 77 refused after its resets); one already in flight when the clock rewinds can still
     # arrive, and the controller refuses it: at most that one per reset (the first reason in a CI
     # run: "chunk stamped 7.010 s in the future", with a wrench from before the rewind)
-    future = [line for line in logs["controller_node"].splitlines() if "chunk stamped" in line and "in the future" in line]
+    # counted as refusals ("action chunk refused: …"), not log lines: the same refusal is logged
+    # again when it turns the mode to holding ("holding: chunk refused: …", a CI run saw both)
+    future = [line for line in logs["controller_node"].splitlines()
+              if "action chunk refused: chunk stamped" in line and "in the future" in line]
     assert len(future) <= result["episodes"] - 1, future
 
 
