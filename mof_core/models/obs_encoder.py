@@ -80,6 +80,12 @@ class ObservationEncoder(nn.Module):
         #: the policy's normalizer (`MoFPolicy.set_normalizer` sets it): object positions use its scales.
         self.normalizer: FrameNormalizer | None = None
 
+    def set_trunk_dtype(self, dtype: torch.dtype) -> None:
+        """Every camera's ResNet-18 trunk stored and run in `dtype` (`ResNet18Encoder.set_trunk_dtype`);
+        the point-cloud encoder, the proprioception and the object features stay fp32."""
+        for encoder in self.image_encoders.values():
+            encoder.set_trunk_dtype(dtype)  # type: ignore[operator]
+
     # ------------------------------------------------------------------ validation
     def check_obs(self, obs: Mapping[str, torch.Tensor]) -> int:
         """Validate keys and shapes of an observation dict; returns the batch size."""

@@ -122,11 +122,27 @@ class ResNet18Encoder(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
+    @property
+    def trunk_dtype(self) -> torch.dtype:
+        """The dtype the trunk's weights are stored and run in (fp32, or bf16 for inference)."""
+        return self.backbone.conv1.weight.dtype
+
+    def set_trunk_dtype(self, dtype: torch.dtype) -> None:
+        """Store and run the convolutional trunk in `dtype` (``torch.bfloat16`` for inference,
+        ``torch.float32`` to train). The ImageNet normalization, the spatial softmax and the
+        projection stay fp32: the trunk's input is rounded to `dtype` and its feature map cast
+        back to fp32 before the softmax, whose expected coordinates bf16 would round to ~3
+        digits."""
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"trunk dtype must be torch.float32 or torch.bfloat16, got {dtype}")
+        self.backbone.to(dtype)
+
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         if rgb.ndim != 4 or rgb.shape[1] != 3:
             raise ValueError(f"ResNet18Encoder expects (N, 3, H, W) images, got {tuple(rgb.shape)}")
         x = (rgb - self.mean) / self.std
-        return self.proj(self.pool(self.backbone(x)))
+        features = self.backbone(x.to(self.trunk_dtype)).to(torch.float32)
+        return self.proj(self.pool(features))
 
 
 def load_torchvision_weights(trunk: ResNet18Trunk, path: str | Path) -> dict[str, list[str]]:

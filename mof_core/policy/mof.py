@@ -242,7 +242,10 @@ class MoFPolicy(nn.Module):
 
     def set_inference_dtype(self, dtype: torch.dtype, device: torch.device | str = "cpu") -> None:
         """Store the frame experts' weights once, stacked, in `dtype` (``torch.bfloat16`` or
-        ``torch.float32``); the observation encoder and the router stay fp32.
+        ``torch.float32``), and the cameras' ResNet-18 trunks in `dtype` too (the paper config's
+        three trunks were ~60 % of a bf16 chunk while they stayed fp32); the rest of the
+        observation encoder (spatial softmax, projections, proprioception, objects) and the
+        router stay fp32.
 
         Where the casts are in bf16 (everything else is fp32): the experts' products round their
         input to bf16 and return fp32 (`mof_core.models.skinny_gemm.batched_linear`, the batched
@@ -254,6 +257,7 @@ class MoFPolicy(nn.Module):
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"inference dtype must be torch.float32 or torch.bfloat16, got {dtype}")
         self._executor().bind(dtype, device)
+        self.obs_encoder.set_trunk_dtype(dtype)
 
     def expert_predictions(
         self, x_m: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, execution: Execution | None = None

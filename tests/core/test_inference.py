@@ -85,9 +85,18 @@ def test_aliased_weights_follow_training_and_state_dict() -> None:
     assert p0.untyped_storage().data_ptr() in stacked_storages(policy)
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny_dit"])
+@pytest.mark.parametrize("name", ["tiny", "tiny_dit", "tiny_camera"])
 def test_bf16_actions_within_tolerance_of_fp32(name: str) -> None:
-    if name == "tiny_dit":
+    if name == "tiny_camera":
+        from mof_core.policy.config import CameraConfig, VisionConfig
+
+        config = preset("tiny", vision=VisionConfig(cameras=(CameraConfig("head", crop=(76, 76)),), feature_dim=16,
+                                                    num_keypoints=8))
+        torch.manual_seed(0)
+        policy = build_policy(config).eval()
+        _perturb_(policy, 0)
+        policy.set_normalizer(synthetic_normalizer(config))
+    elif name == "tiny_dit":
         config = preset("tiny", denoiser="dit", dit=DiTConfig(d_model=32, n_layers=2, n_heads=4, step_embed_dim=16))
         torch.manual_seed(0)
         policy = build_policy(config).eval()
@@ -100,7 +109,11 @@ def test_bf16_actions_within_tolerance_of_fp32(name: str) -> None:
     bf = copy.deepcopy(policy)
     bf.set_inference_dtype(torch.bfloat16)
     assert bf.expert_dtype == torch.bfloat16
-    assert all(p.dtype == torch.float32 for p in bf.obs_encoder.parameters())
+    # the cameras' trunks are bf16; the softmax heads, projections and the router stay fp32
+    for param_name, p in bf.obs_encoder.named_parameters():
+        assert p.dtype == (torch.bfloat16 if ".backbone." in param_name else torch.float32), param_name
+    assert any(".backbone." in n for n, _ in bf.obs_encoder.named_parameters()) == (name == "tiny_camera")
+    assert all(p.dtype == torch.float32 for p in bf.router.parameters())
     for execution in ("batched", "loop"):
         out = bf.predict_action(obs, gen(), execution=execution)
         assert out.actions.dtype == torch.float32
@@ -109,6 +122,36 @@ def test_bf16_actions_within_tolerance_of_fp32(name: str) -> None:
     # back to fp32: the weights were rounded to bf16, the computation is fp32 again
     bf.set_inference_dtype(torch.float32)
     assert bf.expert_dtype == torch.float32
+    assert all(p.dtype == torch.float32 for p in bf.obs_encoder.parameters())
+
+
+def test_a_bf16_trunk_keeps_its_softmax_in_fp32_and_its_features_close() -> None:
+    """`ResNet18Encoder.set_trunk_dtype(bf16)`: the trunk runs in bf16 (its feature map differs
+    from fp32's by bf16 rounding, not more), the spatial softmax and the projection get an fp32
+    map (fp32 output), and fp32 → bf16 → fp32 gives the fp32 features of the rounded weights."""
+    from mof_core.models.vision import ResNet18Encoder
+
+    torch.manual_seed(0)
+    enc = ResNet18Encoder(feature_dim=16, num_keypoints=8).eval()
+    rgb = torch.rand(2, 3, 64, 64, generator=gen())
+    with torch.no_grad():
+        ref = enc(rgb)
+        bf = copy.deepcopy(enc)
+        bf.set_trunk_dtype(torch.bfloat16)
+        assert bf.trunk_dtype == torch.bfloat16 and bf.proj.weight.dtype == torch.float32
+        seen: list[torch.Tensor] = []
+        bf.pool.register_forward_pre_hook(lambda _m, args: seen.append(args[0]))
+        out = bf(rgb)
+        assert seen[0].dtype == torch.float32 and out.dtype == torch.float32
+        rel = float((out - ref).abs().max() / ref.abs().max())
+        assert 0 < rel <= 0.05, rel
+        bf.set_trunk_dtype(torch.float32)
+        rounded = copy.deepcopy(enc)
+        for p in rounded.backbone.parameters():
+            p.copy_(p.to(torch.bfloat16).to(torch.float32))
+        assert torch.equal(bf(rgb), rounded(rgb))
+    with pytest.raises(ValueError, match="trunk dtype"):
+        enc.set_trunk_dtype(torch.float16)
 
 
 def test_bf16_keeps_the_frame_maps_exact() -> None:
