@@ -54,6 +54,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from mof_core import robot_model as rm
+from mof_core.analysis.router_plot import late_phase_weights
 from mof_core.action_space import ActionLayout
 from mof_core.control.chunk import ActionChunkData
 from mof_core.control.config import DEFAULT_YAML, SIM_YAML, ControllerConfig
@@ -193,6 +194,13 @@ class EpisodeResult:
         if self.router_weights:
             out["expert_names"] = list(self.expert_names)
             out["router_weights_per_chunk"] = [np.asarray(w).mean(axis=0).round(4).tolist() for w in self.router_weights]
+            # what the router analysis reads (`RouterEpisode.from_summary`): every handed-over
+            # chunk's stamp and its late-phase weights (the mean of the last 4 denoising steps)
+            n = min(len(self.chunk_times), len(self.router_weights))
+            out["chunk_stamps_s"] = [round(self.chunk_times[i][0], 4) for i in range(n)]
+            out["router_late_weights_per_chunk"] = (
+                late_phase_weights(np.stack([np.asarray(w) for w in self.router_weights[:n]])).round(6).tolist() if n else []
+            )
         return out
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -199,7 +199,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the simulator applies each command S seconds late (default 0)")
     parser.add_argument("--controller-set", dest="controller_overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="override a controller parameter (e.g. ik.ee_gain=0.05)")
+    parser.add_argument("--router-report", metavar="DIR", default=None,
+                        help="a policy with a router: write the Fig. 4 plot of its weights over task progress "
+                             "(DIR/router_TASK.png) and add its modulation amplitude to the output")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def router_summary(task: str, per_episode: Sequence[dict[str, Any]], out_dir: str) -> dict[str, Any]:
+    """The router analysis of the rollout (`mof_core.analysis.router_report`): the Fig. 4 plot of
+    the late-phase weights over task progress and the modulation amplitude (10 progress bins, the
+    std over bins of each expert's binned mean, averaged over the experts; 0 for a router that
+    ignores the task's phase). ValueError when no episode recorded router weights."""
+    from mof_core.analysis.router_plot import RouterEpisode
+    from mof_core.analysis.router_report import router_report
+
+    with_router = [r for r in per_episode if r.get("chunk_stamps_s")]
+    if not with_router:
+        raise ValueError("--router-report: no episode recorded router weights (the policy has no router)")
+    names = list(with_router[0]["expert_names"])
+    report = router_report({task: [RouterEpisode.from_summary(r) for r in with_router]}, names, out_dir)
+    per_task = report["tasks"][task]
+    return {"expert_names": names, "n_bins": report["n_bins"], "episodes": per_task["episodes"],
+            "windows": per_task["windows"], "amplitude": per_task["amplitude"],
+            "binned_mean": per_task["binned_mean"], "plot": per_task["plot"]}  # fmt: skip
 
 
 def spec_from_args(args: argparse.Namespace) -> RolloutSpec:
@@ -222,6 +244,8 @@ def run(args: argparse.Namespace) -> int:
         seeds = eval_seeds(args.seed, args.episodes)
         if args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        if args.router_report is not None and spec.policy == SCRIPTED:
+            raise ValueError("--router-report needs a checkpoint with a router, not --policy scripted")
     except ValueError as exc:
         print(f"mof rollout: {exc}", file=sys.stderr)
         return 2
@@ -234,6 +258,12 @@ def run(args: argparse.Namespace) -> int:
     summary = {"task": args.task, "policy": args.checkpoint or SCRIPTED, **summarize(per_episode),
                "workers": args.workers, "wall_s": round(time.monotonic() - start, 2),
                "seeds": [seeds[0], seeds[-1]], "spec": asdict(spec), "per_episode": per_episode}  # fmt: skip
+    if args.router_report is not None:
+        try:
+            summary["router"] = router_summary(args.task, per_episode, args.router_report)
+        except ValueError as exc:
+            print(f"mof rollout: {exc}", file=sys.stderr)
+            return 2
     if args.json:
         print(json.dumps(summary))
     else:
@@ -241,4 +271,7 @@ def run(args: argparse.Namespace) -> int:
               f"({100 * summary['success_rate']:.0f} ± {100 * summary['success_rate_se']:.0f} %), "
               f"{summary['guard_latches']} guard latches, peak wrist force {summary['peak_wrist_force_n']:.1f} N, "
               f"{summary['real_time_factor']}x real time per worker")  # fmt: skip
+        if "router" in summary:
+            print(f"router: modulation amplitude {summary['router']['amplitude']:.4f} over "
+                  f"{summary['router']['episodes']} episodes, plot {summary['router']['plot']}")
     return 0

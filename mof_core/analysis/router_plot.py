@@ -24,7 +24,7 @@ and its correlation with MoF-MoE's advantage are in `mof_core.analysis.router_mo
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -119,6 +119,24 @@ class RouterEpisode:
             raise ValueError(f"router_weights must be one (denoising steps, experts) shape for every chunk, got {sorted(shapes)}")
         per_step = np.stack([np.asarray(record.router_weights[i], dtype=np.float64) for i in range(n)])
         return cls(np.round(stamps * _NS).astype(np.int64), late_phase_weights(per_step, late_steps),
+                   span_ns=(0, round(duration * _NS)))
+
+    @classmethod
+    def from_summary(cls, episode: Mapping[str, Any]) -> RouterEpisode:
+        """A closed-loop episode from its JSON summary (`EpisodeResult.to_dict`, what `mof rollout
+        --json` prints per episode): ``chunk_stamps_s``, ``router_late_weights_per_chunk`` and
+        ``duration_s``, the same episode `from_rollout` builds from the result itself."""
+        missing = [k for k in ("chunk_stamps_s", "router_late_weights_per_chunk", "duration_s") if k not in episode]
+        if missing:
+            raise ValueError(f"the episode summary has no {', '.join(missing)} (a policy without a router, or a "
+                             "rollout of an older version)")
+        stamps = np.asarray(episode["chunk_stamps_s"], dtype=np.float64)
+        if stamps.size == 0:
+            raise ValueError("the rollout recorded no chunk with router weights")
+        duration = float(episode["duration_s"])
+        if not (np.isfinite(duration) and duration > 0):
+            raise ValueError(f"the rollout's duration_s must be > 0, got {episode['duration_s']!r}")
+        return cls(np.round(stamps * _NS).astype(np.int64), np.asarray(episode["router_late_weights_per_chunk"]),
                    span_ns=(0, round(duration * _NS)))
 
     def progress(self) -> np.ndarray:

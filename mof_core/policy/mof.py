@@ -243,7 +243,7 @@ class MoFPolicy(nn.Module):
     def set_inference_dtype(self, dtype: torch.dtype, device: torch.device | str = "cpu") -> None:
         """Store the frame experts' weights once, stacked, in `dtype` (``torch.bfloat16`` or
         ``torch.float32``), and the cameras' ResNet-18 trunks in `dtype` too (the paper config's
-        three trunks were ~60 % of a bf16 chunk while they stayed fp32); the rest of the
+        three trunks, two 84×84 frames each: 134 → 72 ms a chunk on the 2-core CPU); the rest of the
         observation encoder (spatial softmax, projections, proprioception, objects) and the
         router stay fp32.
 

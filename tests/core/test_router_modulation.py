@@ -106,6 +106,15 @@ def test_rollout_progress_is_the_chunk_stamp_over_the_episode_duration() -> None
     ep = RouterEpisode.from_rollout(result)
     np.testing.assert_allclose(ep.progress(), [0.0, 0.2, 0.4, 0.6])
     np.testing.assert_allclose(ep.weights, np.stack([w[12:].mean(axis=0) for w in per_chunk[:4]]), atol=1e-15)
+    # the JSON summary (`mof rollout --json`) carries the same episode, to its rounding
+    summary = json.loads(json.dumps(result.to_dict()))
+    assert summary["chunk_stamps_s"] == [0.0, 1.6, 3.2, 4.8] and len(summary["router_late_weights_per_chunk"]) == 4
+    from_json = RouterEpisode.from_summary(summary)
+    np.testing.assert_array_equal(from_json.stamps_ns, ep.stamps_ns)
+    assert from_json.span_ns == ep.span_ns
+    np.testing.assert_allclose(from_json.weights, ep.weights, atol=5e-7)
+    with pytest.raises(ValueError, match="router_late_weights_per_chunk"):
+        RouterEpisode.from_summary({k: v for k, v in summary.items() if k != "router_late_weights_per_chunk"})
     with pytest.raises(ValueError, match="no chunk with router weights"):
         RouterEpisode.from_rollout(EpisodeResult(**{**result.__dict__, "router_weights": []}))
     with pytest.raises(ValueError, match="outside the episode's span"):

@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from mof_core.cli import main
@@ -86,19 +87,47 @@ def test_summary_statistics() -> None:
     assert math.isclose(total["pooled_success_rate"], 0.7) and math.isclose(total["pooled_se"], math.sqrt(0.21 / 30))
 
 
-def _tiny_run(run_dir: Path, steps: list[int]) -> None:
+def _tiny_run(run_dir: Path, steps: list[int], perturb: bool = False) -> None:
+    from mof_core.bench.policy import _perturb_
     from mof_core.normalizer import FrameNormalizer
     from mof_core.policy import build_policy, preset
 
     torch.manual_seed(0)
     config = preset("tiny")
     policy = build_policy(config)
+    if perturb:  # the router head off its zero initialisation: weights that depend on the input
+        _perturb_(policy, 0)
     rng = np.random.default_rng(0)
     layout = config.action_layout
     policy.set_normalizer(FrameNormalizer.fit(layout, {f: rng.uniform(-0.5, 0.5, (64, layout.dim)) for f in config.frames_needed}))
     for step in steps:
         save_checkpoint(run_dir / "checkpoints" / f"step_{step:07d}", policy, RunConfig(policy=policy.config.to_dict()),
                         policy.normalizer, None, TrainState(step=step))  # fmt: skip
+
+
+def test_rollout_router_report_is_the_modulation_of_the_late_phase_weights(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    run_dir = tmp_path / "run"
+    _tiny_run(run_dir, [5], perturb=True)
+    out_dir = tmp_path / "router"
+    code = main(["rollout", str(run_dir / "checkpoints" / "step_0000005"), "--task", "lift_tray", "--episodes", "2",
+                 "--episode-time", "3.5", "--zero-latency", "--router-report", str(out_dir), "--json"])  # fmt: skip
+    assert code == 0
+    out = _last_json(capsys)
+    router = out["router"]
+    assert router["episodes"] == 2 and Path(router["plot"]).is_file() and Path(router["plot"]).parent == out_dir
+    # the amplitude, computed here from the per-episode JSON: chunks binned by stamp / duration
+    # into 10 bins, each expert's mean per filled bin, std over the bins, mean over the experts
+    progress = np.concatenate([np.asarray(e["chunk_stamps_s"]) / e["duration_s"] for e in out["per_episode"]])
+    late = np.concatenate([np.asarray(e["router_late_weights_per_chunk"]) for e in out["per_episode"]])
+    assert late.shape == (router["windows"], len(router["expert_names"])) and router["windows"] >= 4
+    np.testing.assert_allclose(late.sum(axis=1), 1.0, atol=1e-5)
+    bins = np.minimum((progress * 10).astype(int), 9)
+    means = np.stack([late[bins == b].mean(axis=0) for b in np.unique(bins)])
+    assert router["amplitude"] == pytest.approx(float(means.std(axis=0).mean()), abs=1e-6)
+    assert router["amplitude"] > 0  # the tiny policy's router sees the denoising state: not constant
+    assert main(["rollout", "--policy", "scripted", "--task", "lift_tray", "--episodes", "1", "--router-report",
+                 str(out_dir)]) == 2  # fmt: skip
+    assert "router" in capsys.readouterr().err
 
 
 def test_eval_closed_loop_runs_the_last_checkpoints_on_the_same_seeds(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
