@@ -14,6 +14,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 #: subcommand -> (module, one-line help). `bench` has its own targets (see BENCH_TARGETS).
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -41,7 +42,7 @@ class _LazyModule:
     def __init__(self, name: str) -> None:
         self.name = name
 
-    def load(self):
+    def load(self) -> Any:
         try:
             return importlib.import_module(self.name)
         except ModuleNotFoundError as exc:

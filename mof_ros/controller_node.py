@@ -42,13 +42,14 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.serialization import deserialize_message
+from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from mof_core import robot_model
 from mof_core.control.chunk import SUPPORTED_LAYOUTS, ns_to_seconds
 from mof_core.control.config import NODE_NAME, ControllerConfig
-from mof_core.control.controller import TRACKING, WholeBodyController
+from mof_core.control.controller import TRACKING, ControllerStatusData, WholeBodyController
 from mof_core.control.gc_policy import OutOfLoopCollector
 from mof_ros import messages
 from mof_ros.parameters import declare_parameters, node_specs
@@ -207,7 +208,7 @@ class ControllerNode(Node):
             self.status_pub.publish(self._status_msg(status, now_msg))
         self._collector.after_cycle()  # the command is out: the rest of the period is slack
 
-    def _status_msg(self, status, now_msg) -> ControllerStatus:
+    def _status_msg(self, status: ControllerStatusData, now_msg: Time) -> ControllerStatus:
         msg = ControllerStatus()
         msg.header.stamp = now_msg.to_msg()
         msg.mode = status.mode

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from mof_msgs.msg import ActionChunk, ObjectPoses, RouterWeights
@@ -138,7 +139,7 @@ class PolicyNode(Node):
         except ValueError as exc:
             self.get_logger().warning(f"ignoring odometry: {exc}", throttle_duration_sec=2.0)
 
-    def _image_callback(self, camera: str):
+    def _image_callback(self, camera: str) -> Callable[[Image], None]:
         def on_image(msg: Image) -> None:
             try:
                 self.runner.add_image(camera, messages.stamp_to_ns(msg.header.stamp), messages.image_from_msg(msg))

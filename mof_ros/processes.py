@@ -46,7 +46,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 DOMAIN_LOCK_DIR = Path(os.environ.get("MOF_DOMAIN_LOCK_DIR", "/tmp/mof-ros-domains"))
 
@@ -73,7 +73,7 @@ def held_domain_id(candidates: Iterable[int], lock_dir: Path = DOMAIN_LOCK_DIR) 
     raise RuntimeError(f"no free ROS_DOMAIN_ID among {min(order)}..{max(order)}" if order else "no candidate domain ids")
 
 
-def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
+def stop_process(proc: subprocess.Popen[Any], timeout: float = 10.0) -> int | None:
     """SIGINT, wait up to `timeout`, then SIGKILL. Returns the exit code."""
     if proc.poll() is None:
         with suppress(ProcessLookupError):

@@ -26,9 +26,9 @@ import re
 import threading
 import time
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
@@ -252,7 +252,7 @@ class TopicRecorder:
                 node.create_subscription(msg_type, topic, self._callback(topic), qos_depth, raw=True)
             )
 
-    def _callback(self, topic: str):
+    def _callback(self, topic: str) -> Callable[[bytes], None]:
         def write(data: bytes) -> None:
             self.recorder.write(topic, data, time.time_ns(), self.node.get_clock().now().nanoseconds)
 
@@ -309,7 +309,7 @@ def _stream_records(path: str | os.PathLike[str]) -> Iterator[object]:
             yield record
 
 
-def read_messages(path: str | os.PathLike[str], topics: list[str] | None = None):
+def read_messages(path: str | os.PathLike[str], topics: list[str] | None = None) -> Iterator[tuple[str, int, Any]]:
     """Yield (topic, log_time_ns, decoded message) from an MCAP file written by `McapRecorder`.
 
     A closed file is read through its index in log-time order; a file whose recorder died (no
@@ -339,7 +339,7 @@ def read_messages(path: str | os.PathLike[str], topics: list[str] | None = None)
             yield channel.topic, record.log_time, decode(record.data)
 
 
-def _read_indexed_messages(path: str | os.PathLike[str], topics: list[str] | None):
+def _read_indexed_messages(path: str | os.PathLike[str], topics: list[str] | None) -> Iterator[tuple[str, int, Any]]:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 

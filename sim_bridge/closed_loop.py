@@ -54,8 +54,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from mof_core import robot_model as rm
-from mof_core.analysis.router_plot import late_phase_weights
 from mof_core.action_space import ActionLayout
+from mof_core.analysis.router_plot import late_phase_weights
 from mof_core.control.chunk import ActionChunkData
 from mof_core.control.config import DEFAULT_YAML, SIM_YAML, ControllerConfig
 from mof_core.control.controller import LATCHED, WholeBodyController

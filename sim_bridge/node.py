@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from rclpy.clock import Clock as RosClock
@@ -179,7 +180,7 @@ class SimBridgeNode(Node):
         self._command_stamp = -math.inf
         self._published = -math.inf
 
-    def _on_reset(self, request, response):
+    def _on_reset(self, request: Any, response: Any) -> Any:
         try:
             seed = self._episode_seed()
             self._reset(seed)
@@ -192,13 +193,13 @@ class SimBridgeNode(Node):
         self.get_logger().info(f"episode reset, seed {seed}")
         return response
 
-    def _on_success(self, request, response):
+    def _on_success(self, request: Any, response: Any) -> Any:
         response.success = self.env.success()
         response.message = f"task={self.env.task.name} seed={self.env.seed} t={self.env.time:.2f}"
         return response
 
     # --------------------------------------------------------------------------- commands
-    def _on_command(self, msg) -> None:
+    def _on_command(self, msg: Any) -> None:
         try:
             command = JointCommand.from_message(list(msg.name), list(msg.velocity), list(msg.position))
         except ValueError as exc:
@@ -304,7 +305,7 @@ class SimBridgeNode(Node):
             self._report_wall = now
             self._report_sim = self.env.time
 
-    def _stamp(self):
+    def _stamp(self) -> Any:
         from builtin_interfaces.msg import Time
 
         sec, nanosec = stamp_parts(self.env.time)

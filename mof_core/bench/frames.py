@@ -55,7 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _time_us(fn: Callable[[], object], repeats: int, warmup: int = 10, device: str = "cpu") -> tuple[float, float]:
     """(median, min) wall time of fn() in microseconds (synchronizing an accelerator per call)."""
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    def sync() -> None:
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+
     for _ in range(warmup):
         fn()
     sync()

@@ -43,10 +43,13 @@ import shutil
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, TypeAlias, cast
 
 import numpy as np
 import zarr
+
+#: a zarr array of any metadata version (zarr 3's Array is generic in it)
+ZarrArray: TypeAlias = "zarr.Array[Any]"
 
 SCHEMA_VERSION = 2
 #: what each schema version added (for the refusal message of an older store).
@@ -239,7 +242,7 @@ class EpisodeStore:
         append leaves one trailing 0). Every data array must hold at least ``ends[n-1]`` rows;
         rows past it, attribute entries past ``n`` and a torn trailing end are uncommitted.
         """
-        ends_array = cast(zarr.Array, self._group["meta/episode_ends"])
+        ends_array = cast("ZarrArray", self._group["meta/episode_ends"])
         ends = np.asarray(ends_array[:], dtype=np.int64)
         n = 0
         while n < ends.shape[0] and ends[n] > (ends[n - 1] if n else 0):
@@ -256,7 +259,7 @@ class EpisodeStore:
                              f"{steps} rows: the store is damaged")
         extra = 0
         for key in present:
-            rows = int(cast(zarr.Array, data[key]).shape[0])
+            rows = int(cast("ZarrArray", data[key]).shape[0])
             if rows < steps:
                 raise ValueError(f"episode store {self.path}: data/{key} has {rows} rows but episode_ends commits "
                                  f"{steps}: the store is damaged")
@@ -275,7 +278,7 @@ class EpisodeStore:
             return n
         warnings.warn(f"episode store {self.path}: dropping {what}", stacklevel=4)
         for key in present:
-            array = cast(zarr.Array, data[key])
+            array = cast("ZarrArray", data[key])
             array.resize((steps, *array.shape[1:]))
         self._group.attrs.update({k: list(attrs[k])[:n] for k in ("episode_seeds", "episode_success")})
         ends_array.resize((n,))
@@ -312,7 +315,7 @@ class EpisodeStore:
     @property
     def episode_ends(self) -> np.ndarray:
         """Cumulative episode lengths, (E,) int64 (committed episodes only)."""
-        return np.asarray(cast(zarr.Array, self._group["meta/episode_ends"])[: self._n_episodes], dtype=np.int64)
+        return np.asarray(cast("ZarrArray", self._group["meta/episode_ends"])[: self._n_episodes], dtype=np.int64)
 
     @property
     def n_episodes(self) -> int:
@@ -320,7 +323,7 @@ class EpisodeStore:
 
     @property
     def n_steps(self) -> int:
-        ends = cast(zarr.Array, self._group["meta/episode_ends"])
+        ends = cast("ZarrArray", self._group["meta/episode_ends"])
         return int(cast(np.int64, ends[self._n_episodes - 1])) if self._n_episodes else 0
 
     @property
@@ -342,18 +345,18 @@ class EpisodeStore:
         if not -n <= i < n:
             raise IndexError(f"episode index {i} out of range for a store with {n} episodes")
         i = i % n
-        ends = cast(zarr.Array, self._group["meta/episode_ends"])
+        ends = cast("ZarrArray", self._group["meta/episode_ends"])
         start = int(cast(np.int64, ends[i - 1])) if i > 0 else 0
         return slice(start, int(cast(np.int64, ends[i])))
 
-    def array(self, key: str) -> zarr.Array:
+    def array(self, key: str) -> ZarrArray:
         """The zarr array ``data/<key>`` (index it to read; ``[:]`` loads it)."""
         if key not in self.keys:
             raise KeyError(f"no array {key!r} in the store; keys are {list(self.keys)}")
         full = f"data/{key}"
         if full not in self._group:
             raise KeyError(f"array {key!r} is not written yet (the store has no episodes)")
-        return cast(zarr.Array, self._group[full])
+        return cast("ZarrArray", self._group[full])
 
     def episode(self, i: int, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Episode ``i`` as numpy arrays (all keys, or the given ones)."""
@@ -405,9 +408,9 @@ class EpisodeStore:
             elif value.ndim != 2:
                 raise ValueError(f"episode key {key!r} has shape {value.shape}, expected (T, n)")
             full = f"data/{key}"
-            if full in self._group and cast(zarr.Array, self._group[full]).shape[1:] != value.shape[1:]:
+            if full in self._group and cast("ZarrArray", self._group[full]).shape[1:] != value.shape[1:]:
                 raise ValueError(
-                    f"episode key {key!r} has per-step shape {value.shape[1:]}, the store holds {cast(zarr.Array, self._group[full]).shape[1:]}"
+                    f"episode key {key!r} has per-step shape {value.shape[1:]}, the store holds {cast('ZarrArray', self._group[full]).shape[1:]}"
                 )
             out[key] = value
         return out
@@ -428,13 +431,13 @@ class EpisodeStore:
                 data.create_array(
                     key, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=(chunk_rows, *value.shape[1:])
                 )
-            cast(zarr.Array, data[key]).append(value, axis=0)
+            cast("ZarrArray", data[key]).append(value, axis=0)
         length = next(iter(arrays.values())).shape[0]
         seeds = [*self.episode_seeds, None if seed is None else int(seed)]
         flags = [*self.episode_success, bool(success)]
         self._group.attrs.update({"episode_seeds": seeds, "episode_success": flags})
         # the commit: an episode exists once its end is written (see the module docstring)
-        ends = cast(zarr.Array, self._group["meta/episode_ends"])
+        ends = cast("ZarrArray", self._group["meta/episode_ends"])
         ends.append(np.array([self.n_steps + length], dtype=np.int64))
         self._n_episodes += 1
         return self._n_episodes - 1
