@@ -27,6 +27,8 @@ Layout of OUT::
         eval/step_<n>.json        the rollouts of one checkpoint (per-episode results)
         cell.json                 written last: the cell is finished (trained and evaluated)
     results.json, results.md, results.png     the merge of every finished cell
+    router_<task>.png, router_modulation.png  with a mof_moe cell: its router over task progress
+                                              (Fig. 4) and the amplitude against its advantage
 
 Resumable: a cell with ``cell.json`` is not touched again; an interrupted one resumes training
 from its ``latest`` checkpoint and re-runs only the checkpoints without an ``eval`` file.
@@ -77,6 +79,8 @@ DEMOS_SUMMARY = "demos.json"
 CELLS_DIR = "cells"
 CELL_FILE = "cell.json"
 EVAL_DIR = "eval"
+#: the variant whose router the merge analyses (the paper's Fig. 4 and router modulation)
+ROUTER_VARIANT = "mof_moe"
 TABLE_FILE = "results.md"
 CHART_FILE = "results.png"
 #: the first held-out seed (= sim_bridge.tasks.EVAL_SEEDS.start; checked in __post_init__)
@@ -475,11 +479,45 @@ def merge(out: str | Path) -> dict[str, Any]:
     results = {"settings": settings.to_dict(), "eval_seeds": [settings.eval_seeds()[0], settings.eval_seeds()[-1]],
                "variants": variants, "oracle_frame": comparison["oracle"], "worst_frame": comparison["worst"],
                "worst_minus_oracle": comparison["worst_minus_oracle"], "missing_cells": missing, "cells": cells}
+    if ROUTER_VARIANT in cells:
+        results["router"] = router_analysis(settings, out, cells[ROUTER_VARIANT], variants[ROUTER_VARIANT])
     _write_json(out / RESULTS_FILE, results)
     (out / TABLE_FILE).write_text(format_table(results) + "\n")
     if variants:
         bar_chart(results, out / CHART_FILE)
     return results
+
+
+def router_analysis(settings: ExperimentSettings, out: Path, cells: dict[str, dict[str, Any]],
+                    variant: dict[str, Any]) -> dict[str, Any]:
+    """The router of `ROUTER_VARIANT` over its evaluation rollouts (every seed, every evaluated
+    checkpoint; `mof_core.analysis.router_report`): the Fig. 4 plot ``OUT/router_<task>.png``,
+    the modulation amplitude, the binned means, and its advantage over the oracle frame (the
+    quantity the paper correlates with the amplitude across tasks)."""
+    from mof_core.analysis.router_plot import RouterEpisode
+    from mof_core.analysis.router_report import router_report
+
+    episodes: list[RouterEpisode] = []
+    names: list[str] = []
+    for seed, cell in cells.items():
+        for row in cell.get("per_checkpoint", []):
+            saved = json.loads((cell_dir(out, ROUTER_VARIANT, int(seed)) / EVAL_DIR / f"{row['checkpoint']}.json").read_text())
+            for episode in saved["per_episode"]:
+                if episode.get("chunk_stamps_s"):
+                    episodes.append(RouterEpisode.from_summary(episode))
+                    names = list(episode["expert_names"])
+    if not episodes:
+        return {"variant": ROUTER_VARIANT, "episodes": 0, "error": "no evaluation episode recorded router weights"}
+    advantage = variant.get("delta_to_oracle")
+    try:
+        report = router_report({settings.task: episodes}, names, out,
+                               advantage=None if advantage is None else {settings.task: advantage})
+    except ValueError as exc:  # e.g. every chunk in one progress bin (episodes of a single chunk)
+        return {"variant": ROUTER_VARIANT, "episodes": len(episodes), "error": str(exc)}
+    per_task = report["tasks"][settings.task]
+    return {"variant": ROUTER_VARIANT, "expert_names": names, "episodes": per_task["episodes"],
+            "windows": per_task["windows"], "amplitude": per_task["amplitude"], "binned_mean": per_task["binned_mean"],
+            "plot": per_task["plot"], "advantage_over_oracle": advantage}  # fmt: skip
 
 
 def _points(fraction: float, signed: bool = False) -> str:
@@ -511,6 +549,11 @@ def format_table(results: dict[str, Any]) -> str:
         lines.append("")
         lines.append(f"Worst frame: {worst} ({_points(results['worst_minus_oracle'], signed=True)} points "
                      "from the oracle).")
+    router = results.get("router")
+    if router is not None and "amplitude" in router:
+        lines.append("")
+        lines.append(f"Router ({router['variant']}, {router['episodes']} evaluation episodes): modulation amplitude "
+                     f"{router['amplitude']:.4f} (10 progress bins; 0 = the same weights in every phase).")
     if results["missing_cells"]:
         lines.append("")
         lines.append(f"Not finished yet: {', '.join(results['missing_cells'])}.")

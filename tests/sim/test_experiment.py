@@ -14,6 +14,7 @@ import math
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mof_core.cli import main
@@ -152,7 +153,30 @@ def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
             d.mkdir(parents=True)
             (d / CELL_FILE).write_text(json.dumps({"variant": name, "seed": seed, "success_rate": rate,
                                                    "train_s": 1.0, "eval_s": 2.0}))  # fmt: skip
+    # mof_moe seed 0 was evaluated on one checkpoint: two episodes whose chunks carry router weights
+    rng = np.random.default_rng(0)
+    episodes = []
+    for duration, stamps in ((8.0, [0.0, 1.6, 3.2, 4.8, 6.4]), (5.0, [0.0, 1.6, 3.2])):
+        late = rng.dirichlet(np.ones(4), size=len(stamps))
+        episodes.append({"seed": len(episodes), "duration_s": duration, "chunk_stamps_s": stamps,
+                         "router_late_weights_per_chunk": late.tolist(),
+                         "expert_names": ["base_rel", "left", "right", "rel_traj"]})  # fmt: skip
+    moe0 = cell_dir(tmp_path, "mof_moe", 0)
+    (moe0 / "eval").mkdir()
+    (moe0 / "eval" / "step_0000006.json").write_text(json.dumps({"per_episode": episodes}))
+    cell = json.loads((moe0 / CELL_FILE).read_text())
+    (moe0 / CELL_FILE).write_text(json.dumps({**cell, "per_checkpoint": [{"checkpoint": "step_0000006", "step": 6}]}))
     results = merge(tmp_path)
+    router = results["router"]
+    assert router["episodes"] == 2 and router["windows"] == 8 and router["expert_names"][1] == "left"
+    # the amplitude, independently: chunks binned by stamp / duration (10 bins), each expert's mean
+    # per filled bin, the std over those bins, the mean over the experts
+    progress = np.concatenate([np.asarray(e["chunk_stamps_s"]) / e["duration_s"] for e in episodes])
+    late = np.concatenate([np.asarray(e["router_late_weights_per_chunk"]) for e in episodes])
+    bins = np.minimum((progress * 10).astype(int), 9)
+    means = np.stack([late[bins == b].mean(axis=0) for b in np.unique(bins)])
+    assert router["amplitude"] == pytest.approx(float(means.std(axis=0).mean()), rel=1e-9)
+    assert router["advantage_over_oracle"] == pytest.approx(0.1) and Path(router["plot"]).is_file()
     left = results["variants"]["dp_left"]
     assert math.isclose(left["success_rate"], 0.7) and math.isclose(left["success_rate_sem"], 0.1 / math.sqrt(3))
     moe = results["variants"]["mof_moe"]
@@ -164,6 +188,7 @@ def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
     table = format_table(results)
     assert "| dp_left | 70.0 ± 5.8 | oracle | 3 |" in table and "| mof_moe | 80.0 ± 10.0 | +10.0 ± 11.5 | 2 |" in table
     assert "Worst frame: dp_base (-40.0 points" in table and "mof_moe:2" in table
+    assert f"modulation amplitude {router['amplitude']:.4f}" in table
     assert (tmp_path / "results.md").read_text().strip() == table and os.path.getsize(tmp_path / "results.png") > 1000
 
 
