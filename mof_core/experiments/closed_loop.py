@@ -524,6 +524,17 @@ def _points(fraction: float, signed: bool = False) -> str:
     return f"{100 * fraction:+.1f}" if signed else f"{100 * fraction:.1f}"
 
 
+def _single_seed_binomial_se(results: dict[str, Any]) -> dict[str, float]:
+    """Per variant trained with one seed: the binomial SE of its pooled episodes (the cell's
+    ``pooled_se``, √(p(1−p)/(k·n))), the only error such a number has."""
+    out: dict[str, float] = {}
+    for name, v in results["variants"].items():
+        cells = results.get("cells", {}).get(name, {})
+        if len(v["seeds"]) == 1 and len(cells) == 1 and "pooled_se" in next(iter(cells.values())):
+            out[name] = float(next(iter(cells.values()))["pooled_se"])
+    return out
+
+
 def format_table(results: dict[str, Any]) -> str:
     """The Markdown table of the paper's Tables 1–3: success (%) mean ± SE over seeds and the
     difference to the oracle frame in points ± SE."""
@@ -535,10 +546,18 @@ def format_table(results: dict[str, Any]) -> str:
              f"({oracle or 'none: no dp_<frame> variant ran'}, the best single-frame DP chosen after the fact), "
              "points ± standard error.", "",
              "| variant | success (%) | Δ oracle (points) | seeds | per seed (%) |", "| --- | --- | --- | --- | --- |"]
+    binomial = _single_seed_binomial_se(results)
     for name, v in results["variants"].items():
         success = format_mean_sem(100 * v["success_rate"], 100 * v["success_rate_sem"], 1)
+        if name in binomial:
+            # one training seed: no spread over seeds is measured; the episodes' binomial SE is
+            # what the number carries
+            success = f"{100 * v['success_rate']:.1f} ± {100 * binomial[name]:.1f} (binomial, 1 seed)"
         if name == oracle:
             delta = "oracle"
+        elif "delta_to_oracle" in v and name in binomial and oracle in binomial:
+            delta = (f"{_points(v['delta_to_oracle'], signed=True)} ± "
+                     f"{_points(math.hypot(binomial[name], binomial[oracle]))} (binomial)")
         elif "delta_to_oracle" in v:
             delta = f"{_points(v['delta_to_oracle'], signed=True)} ± {_points(v['delta_to_oracle_sem'])}"
         else:

@@ -87,6 +87,12 @@ def test_experiment_writes_results_table_chart_and_resumes(tmp_path: Path, capsy
     table = (out / "results.md").read_text()
     rows = {line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ")}
     assert set(VARIANTS) <= set(rows) and all("±" in rows[n] for n in VARIANTS) and "oracle" in rows["dp_left"]
+    # one training seed: the error shown is the cell's binomial SE over its k × n episodes
+    for name in VARIANTS:
+        cell = results["cells"][name]["0"]
+        p = cell["pooled_success_rate"]
+        assert math.isclose(cell["pooled_se"], math.sqrt(p * (1 - p) / 4))  # 2 checkpoints × 2 episodes
+        assert f"| {100 * p:.1f} ± {100 * cell['pooled_se']:.1f} (binomial, 1 seed) |" in rows[name]
     png = (out / "results.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 1000
 
