@@ -5,10 +5,12 @@ chunks this controller cannot execute, are in test_scheduler.py)."""
 from __future__ import annotations
 
 import dataclasses
+import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from mof_core.action_space import ActionLayout
@@ -35,10 +37,17 @@ def test_fields_and_derived_sizes() -> None:
 
 
 @given(st.integers(0, 2**62))
+@example(9_999_999_999_999_999)  # past 2⁵³: float(ns) / 1e9 gives 1e7, the correct rounding 9999999.999999998
 def test_the_stamp_is_exact_in_ns_and_the_seconds_use_the_sensor_conversion(ns: int) -> None:
     c = chunk(stamp_ns=ns)
     assert c.stamp_ns == ns  # an int: no float rounding, however late the clock
-    assert c.stamp == ns_to_seconds(ns) == ns / 1e9  # the float controller_node gives a sensor sample at ns
+    assert c.stamp == ns_to_seconds(ns)  # the float controller_node gives a sensor sample at ns
+    # correctly rounded: the nearest double to ns / 10⁹ (exact rationals). float(ns) / 1e9 is that
+    # only up to 2⁵³ ns (~104 days), where float(ns) is still exact; a wall-clock stamp (~1.8e18 ns)
+    # is past it, which is why the conversion divides the integer
+    assert abs(Fraction(c.stamp) - Fraction(ns, 10**9)) <= Fraction(math.ulp(c.stamp)) / 2
+    if ns <= 2**53:
+        assert c.stamp == ns / 1e9
 
 
 @given(st.integers(0, 10**12))
