@@ -205,25 +205,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
-def router_summary(task: str, per_episode: Sequence[dict[str, Any]], out_dir: str) -> dict[str, Any]:
-    """The router analysis of the rollout (`mof_core.analysis.router_report`): the Fig. 4 plot of
-    the late-phase weights over task progress and the modulation amplitude (10 progress bins, the
-    std over bins of each expert's binned mean, averaged over the experts; 0 for a router that
-    ignores the task's phase). ValueError when no episode recorded router weights."""
-    from mof_core.analysis.router_plot import RouterEpisode
-    from mof_core.analysis.router_report import router_report
-
-    with_router = [r for r in per_episode if r.get("chunk_stamps_s")]
-    if not with_router:
-        raise ValueError("--router-report: no episode recorded router weights (the policy has no router)")
-    names = list(with_router[0]["expert_names"])
-    report = router_report({task: [RouterEpisode.from_summary(r) for r in with_router]}, names, out_dir)
-    per_task = report["tasks"][task]
-    return {"expert_names": names, "n_bins": report["n_bins"], "episodes": per_task["episodes"],
-            "windows": per_task["windows"], "amplitude": per_task["amplitude"],
-            "binned_mean": per_task["binned_mean"], "plot": per_task["plot"]}  # fmt: skip
-
-
 def spec_from_args(args: argparse.Namespace) -> RolloutSpec:
     """The spec of parsed `add_arguments` flags (ValueError on a bad combination or override)."""
     if args.policy == SCRIPTED and args.checkpoint:
@@ -259,10 +240,14 @@ def run(args: argparse.Namespace) -> int:
                "workers": args.workers, "wall_s": round(time.monotonic() - start, 2),
                "seeds": [seeds[0], seeds[-1]], "spec": asdict(spec), "per_episode": per_episode}  # fmt: skip
     if args.router_report is not None:
+        # the Fig. 4 plot of the late-phase weights over task progress and the modulation
+        # amplitude (10 progress bins; 0 for a router that ignores the task's phase)
+        from mof_core.analysis.router_report import rollout_router_summary
+
         try:
-            summary["router"] = router_summary(args.task, per_episode, args.router_report)
+            summary["router"] = rollout_router_summary(args.task, per_episode, args.router_report)
         except ValueError as exc:
-            print(f"mof rollout: {exc}", file=sys.stderr)
+            print(f"mof rollout: --router-report: {exc}", file=sys.stderr)
             return 2
     if args.json:
         print(json.dumps(summary))

@@ -110,16 +110,12 @@ class RouterEpisode:
         n = min(len(record.chunk_times), len(record.router_weights))
         if n == 0:
             raise ValueError("the rollout recorded no chunk with router weights (a policy without a router, or no chunk)")
-        duration = float(record.duration_s)
-        if not (np.isfinite(duration) and duration > 0):
-            raise ValueError(f"the rollout's duration_s must be > 0, got {record.duration_s!r}")
-        stamps = np.asarray([record.chunk_times[i][0] for i in range(n)], dtype=np.float64)
         shapes = {np.shape(record.router_weights[i]) for i in range(n)}
         if len(shapes) != 1 or len(next(iter(shapes))) != 2:
             raise ValueError(f"router_weights must be one (denoising steps, experts) shape for every chunk, got {sorted(shapes)}")
         per_step = np.stack([np.asarray(record.router_weights[i], dtype=np.float64) for i in range(n)])
-        return cls(np.round(stamps * _NS).astype(np.int64), late_phase_weights(per_step, late_steps),
-                   span_ns=(0, round(duration * _NS)))
+        return cls._over_rollout([record.chunk_times[i][0] for i in range(n)], late_phase_weights(per_step, late_steps),
+                                 record.duration_s)
 
     @classmethod
     def from_summary(cls, episode: Mapping[str, Any]) -> RouterEpisode:
@@ -130,14 +126,19 @@ class RouterEpisode:
         if missing:
             raise ValueError(f"the episode summary has no {', '.join(missing)} (a policy without a router, or a "
                              "rollout of an older version)")
-        stamps = np.asarray(episode["chunk_stamps_s"], dtype=np.float64)
-        if stamps.size == 0:
+        if len(episode["chunk_stamps_s"]) == 0:
             raise ValueError("the rollout recorded no chunk with router weights")
-        duration = float(episode["duration_s"])
+        return cls._over_rollout(episode["chunk_stamps_s"], episode["router_late_weights_per_chunk"], episode["duration_s"])
+
+    @classmethod
+    def _over_rollout(cls, stamps_s: Any, late_weights: Any, duration_s: Any) -> RouterEpisode:
+        """Chunks at ``stamps_s`` (s from the episode's start) with their late-phase weights, over
+        the span [0, duration]: what `from_rollout` and `from_summary` both build."""
+        duration = float(duration_s)
         if not (np.isfinite(duration) and duration > 0):
-            raise ValueError(f"the rollout's duration_s must be > 0, got {episode['duration_s']!r}")
-        return cls(np.round(stamps * _NS).astype(np.int64), np.asarray(episode["router_late_weights_per_chunk"]),
-                   span_ns=(0, round(duration * _NS)))
+            raise ValueError(f"the rollout's duration_s must be > 0, got {duration_s!r}")
+        stamps = np.asarray(stamps_s, dtype=np.float64)
+        return cls(np.round(stamps * _NS).astype(np.int64), np.asarray(late_weights), span_ns=(0, round(duration * _NS)))
 
     def progress(self) -> np.ndarray:
         """Task progress of every chunk in [0, 1]."""

@@ -71,3 +71,23 @@ def router_report(
         if report["advantage"]:
             report["modulation_plot"] = plot_amplitude_vs_advantage(amplitude, advantage, out / "router_modulation.png")
     return report
+
+
+def rollout_router_summary(task: str, episodes: Sequence[Mapping[str, Any]], out_dir: str | Path,
+                           advantage: float | None = None) -> dict[str, Any]:
+    """`router_report` of one task's closed-loop episodes given as their JSON summaries
+    (`EpisodeResult.to_dict`: what ``mof rollout --json`` prints and ``mof experiment`` saves):
+    the episodes that recorded router weights, the Fig. 4 plot in `out_dir`, and
+    {expert_names, n_bins, episodes, windows, amplitude, binned_mean, plot} (``advantage``, the
+    policy's advantage over the oracle frame, also draws ``router_modulation.png``). ValueError
+    when no episode recorded router weights, or when their chunks fill fewer than 2 progress bins."""
+    with_router = [e for e in episodes if e.get("chunk_stamps_s")]
+    if not with_router:
+        raise ValueError("no episode recorded router weights (the policy has no router)")
+    names = list(with_router[0]["expert_names"])
+    report = router_report({task: [RouterEpisode.from_summary(e) for e in with_router]}, names, out_dir,
+                           advantage=None if advantage is None else {task: advantage})
+    per_task = report["tasks"][task]
+    return {"expert_names": names, "n_bins": report["n_bins"], "episodes": per_task["episodes"],
+            "windows": per_task["windows"], "amplitude": per_task["amplitude"],
+            "binned_mean": per_task["binned_mean"], "plot": per_task["plot"]}  # fmt: skip

@@ -491,33 +491,23 @@ def merge(out: str | Path) -> dict[str, Any]:
 def router_analysis(settings: ExperimentSettings, out: Path, cells: dict[str, dict[str, Any]],
                     variant: dict[str, Any]) -> dict[str, Any]:
     """The router of `ROUTER_VARIANT` over its evaluation rollouts (every seed, every evaluated
-    checkpoint; `mof_core.analysis.router_report`): the Fig. 4 plot ``OUT/router_<task>.png``,
-    the modulation amplitude, the binned means, and its advantage over the oracle frame (the
-    quantity the paper correlates with the amplitude across tasks)."""
-    from mof_core.analysis.router_plot import RouterEpisode
-    from mof_core.analysis.router_report import router_report
+    checkpoint; `mof_core.analysis.router_report.rollout_router_summary`): the Fig. 4 plot
+    ``OUT/router_<task>.png``, the modulation amplitude, the binned means, and its advantage over
+    the oracle frame (the quantity the paper correlates with the amplitude across tasks)."""
+    from mof_core.analysis.router_report import rollout_router_summary
 
-    episodes: list[RouterEpisode] = []
-    names: list[str] = []
+    episodes: list[dict[str, Any]] = []
     for seed, cell in cells.items():
         for row in cell.get("per_checkpoint", []):
             saved = json.loads((cell_dir(out, ROUTER_VARIANT, int(seed)) / EVAL_DIR / f"{row['checkpoint']}.json").read_text())
-            for episode in saved["per_episode"]:
-                if episode.get("chunk_stamps_s"):
-                    episodes.append(RouterEpisode.from_summary(episode))
-                    names = list(episode["expert_names"])
-    if not episodes:
-        return {"variant": ROUTER_VARIANT, "episodes": 0, "error": "no evaluation episode recorded router weights"}
+            episodes.extend(saved["per_episode"])
     advantage = variant.get("delta_to_oracle")
     try:
-        report = router_report({settings.task: episodes}, names, out,
-                               advantage=None if advantage is None else {settings.task: advantage})
-    except ValueError as exc:  # e.g. every chunk in one progress bin (episodes of a single chunk)
-        return {"variant": ROUTER_VARIANT, "episodes": len(episodes), "error": str(exc)}
-    per_task = report["tasks"][settings.task]
-    return {"variant": ROUTER_VARIANT, "expert_names": names, "episodes": per_task["episodes"],
-            "windows": per_task["windows"], "amplitude": per_task["amplitude"], "binned_mean": per_task["binned_mean"],
-            "plot": per_task["plot"], "advantage_over_oracle": advantage}  # fmt: skip
+        summary = rollout_router_summary(settings.task, episodes, out, advantage)
+    except ValueError as exc:  # no router weights, or every chunk in one progress bin (single-chunk episodes)
+        return {"variant": ROUTER_VARIANT, "episodes": sum(bool(e.get("chunk_stamps_s")) for e in episodes),
+                "error": str(exc)}
+    return {"variant": ROUTER_VARIANT, **summary, "advantage_over_oracle": advantage}
 
 
 def _points(fraction: float, signed: bool = False) -> str:

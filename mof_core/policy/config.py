@@ -327,6 +327,11 @@ class PolicyConfig:
         return 24 if self.layout == "bimanual_hand" else 2
 
     @property
+    def has_router(self) -> bool:
+        """MoF-MoE: a router weighs the frame experts (what the router analysis reads)."""
+        return self.method == "mof" and self.weighting == "router"
+
+    @property
     def obs_keys(self) -> tuple[str, ...]:
         """Every observation key the policy reads: its low-dim features, ``base_pose`` whenever the
         history has more than one step (odometry brings older steps into the newest base frame,

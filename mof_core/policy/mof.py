@@ -116,7 +116,7 @@ class MoFPolicy(nn.Module):
         with torch.device(expert_device) if expert_device is not None else contextlib.nullcontext():
             self.denoisers = nn.ModuleList([self._make_denoiser(cond_dim) for _ in self.frames])
         self.router: FrameRouter | None = None
-        if config.method == "mof" and config.weighting == "router":
+        if config.has_router:
             step_dim = config.unet.step_embed_dim if config.denoiser == "unet" else config.dit.step_embed_dim
             self.router = FrameRouter(cond_dim, len(self.frames), config.router_hidden, config.router_layers, step_dim)
         self.scheduler = make_scheduler(config.scheduler)
