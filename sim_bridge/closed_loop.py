@@ -318,10 +318,9 @@ class LearnedPolicy:
         names, position, _ = env.joint_state()
         self.runner.add_joint_state(stamp_ns, names, position)
         self.runner.add_base_pose(stamp_ns, env.base_pose())
-        if self.runner.objects:  # sim_bridge_node's object poses, base frame at the stamp
-            base_inv = np.linalg.inv(env.base_pose())
-            poses = np.stack([base_inv @ env.object_pose(name) for name in self.runner.objects])
-            self.runner.add_objects(stamp_ns, self.runner.objects, poses)
+        if self.runner.objects:  # sim_bridge_node's /mof/object_poses: the task's objects, base frame at the stamp
+            objects = env.object_poses_base()
+            self.runner.add_objects(stamp_ns, list(objects), np.stack(list(objects.values())))
         if self.needs_images and env.time >= self._next_camera - 1e-9:
             self._next_camera = env.time + self.camera_period
             for camera, image in env.render().items():
@@ -395,15 +394,12 @@ class ClosedLoop:
     ) -> tuple[float, float, np.ndarray]:
         """Measure the state at t, hand the controller the one ``state_delay_s`` old; the live peaks."""
         env = self.env
-        names, position, _ = env.joint_state()
-        peak_f, peak_t = 0.0, 0.0
-        wrench = np.zeros(12)
-        for k, side in enumerate(("left", "right")):
-            force, torque = env.wrench.compute(env.data, side)
-            wrench[6 * k : 6 * k + 3], wrench[6 * k + 3 : 6 * k + 6] = force, torque
-            peak_f = max(peak_f, float(np.linalg.norm(force)))
-            peak_t = max(peak_t, float(np.linalg.norm(torque)))
-        in_transit.append(_State(t, tuple(names), position.copy(), env.base_pose().copy(), wrench.copy()))
+        names, position, _ = env.joint_state()  # fresh copies
+        wrench = env.wrench.compute_both(env.data)
+        per_hand = wrench.reshape(2, 2, 3)  # (hand, force | torque, xyz)
+        norms = np.sqrt(np.einsum("hkx,hkx->hk", per_hand, per_hand))
+        peak_f, peak_t = float(norms[:, 0].max()), float(norms[:, 1].max())
+        in_transit.append(_State(t, names, position, env.base_pose(), wrench))
         while len(in_transit) > self._state_delay_cycles + 1:
             in_transit.popleft()
         if len(in_transit) > self._state_delay_cycles:  # nothing has arrived yet in the first cycles

@@ -20,7 +20,7 @@ time, the loop's own Python being what is left (``loop``):
   guard);
 * ``controller_inputs``: handing the controller the cycle's joint states, odometry and wrenches
   (`ClosedLoop._feed` without the sensors);
-* ``wrench_sensors``: the wrist wrenches from the contacts (`HandWrench.compute`);
+* ``wrench_sensors``: the wrist wrenches from the contacts (`HandWrench.compute_both`, both hands);
 * ``observation``, ``success_check``: `SimEnv.observation` (at each plan) and the task's check
   (every 0.1 s of sim time);
 * ``reset``: `SimEnv.reset` at each episode's start (the objects' randomization and 0.5 s of
@@ -98,7 +98,7 @@ def timed_loop(loop: Any, timers: ExclusiveTimers) -> Iterator[None]:
         (env, "observation", "observation"),
         (env, "success", "success_check"),
         (env, "reset", "reset"),
-        (env.wrench, "compute", "wrench_sensors"),
+        (env.wrench, "compute_both", "wrench_sensors"),
         (policy, "plan", "policy_plan"),
     ]
     if hasattr(policy, "observe"):

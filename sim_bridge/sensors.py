@@ -45,17 +45,33 @@ class HandWrench:
 
     def compute(self, data: mujoco.MjData, side: str) -> tuple[np.ndarray, np.ndarray]:
         """(force (3,) N, torque (3,) N·m about the tool centre), both in the EE frame."""
+        if data.ncon == 0:
+            return np.zeros(3), np.zeros(3)
+        geom_body = self.model.geom_bodyid
+        return self._hand_wrench(data, side, geom_body[data.contact.geom1], geom_body[data.contact.geom2])
+
+    def compute_both(self, data: mujoco.MjData) -> np.ndarray:
+        """[f_left, τ_left, f_right, τ_right] (12,), as `compute` per hand, the contacts' bodies
+        read once (what the closed loop reads every control cycle)."""
+        out = np.zeros(12)
+        if data.ncon == 0:
+            return out
+        geom_body = self.model.geom_bodyid
+        body1, body2 = geom_body[data.contact.geom1], geom_body[data.contact.geom2]
+        for k, side in enumerate(("left", "right")):
+            out[6 * k : 6 * k + 3], out[6 * k + 3 : 6 * k + 6] = self._hand_wrench(data, side, body1, body2)
+        return out
+
+    def _hand_wrench(self, data: mujoco.MjData, side: str, body1: np.ndarray, body2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The wrench on one hand from the contacts whose geoms belong to bodies body1/body2."""
         site = self.sites[side]
         p_ee = data.site_xpos[site]
         rot = data.site_xmat[site].reshape(3, 3)
         force = np.zeros(3)
         torque = np.zeros(3)
-        if data.ncon == 0:
-            return force, torque
-        geom_body = self.model.geom_bodyid
         in_hand = self._in_hand[side]
-        first = in_hand[geom_body[data.contact.geom1]]
-        second = in_hand[geom_body[data.contact.geom2]]
+        first = in_hand[body1]
+        second = in_hand[body2]
         for k in np.flatnonzero(first != second):  # contacts between the hand and anything else
             i = int(k)
             in1 = bool(first[i])

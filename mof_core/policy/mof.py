@@ -59,6 +59,7 @@ from mof_core.frames import (
 )
 from mof_core.models.batched import StackedDiT, StackedUnet1D, loop_unet
 from mof_core.models.dit import DiTDenoiser
+from mof_core.models.grouped import grouped_unet
 from mof_core.models.obs_encoder import ObservationEncoder
 from mof_core.models.router import FrameRouter, uniform_weights
 from mof_core.models.unet1d import ConditionalUnet1D
@@ -66,8 +67,10 @@ from mof_core.normalizer import ExpertFramePlan, FrameNormalizer, NormalizedFram
 from mof_core.policy.config import PolicyConfig
 from mof_core.policy.outputs import PolicyOutput
 
-#: how the frame experts run: stacked into one batched computation, or one after another
-Execution = Literal["batched", "loop"]
+#: how the frame experts run: stacked into one batched computation (inference: the skinny
+#: products of batch 1), one after another, or as grouped convolutions (training batches, U-Net
+#: experts: `mof_core.models.grouped`)
+Execution = Literal["batched", "loop", "grouped"]
 EXECUTIONS: tuple[Execution, ...] = get_args(Execution)
 
 
@@ -268,7 +271,17 @@ class MoFPolicy(nn.Module):
             raise ValueError(f"execution must be one of {EXECUTIONS}, got {execution!r}")
         if execution == "loop" or len(self.frames) == 1:
             return loop_unet(list(self.denoisers), x_m, k, cond)
+        if execution == "grouped":
+            if self.config.denoiser != "unet":
+                raise ValueError(f"execution 'grouped' runs U-Net experts; this policy's are {self.config.denoiser!r}")
+            return grouped_unet(list(self.denoisers), x_m, k, cond)
         return self._executor()(x_m, k, cond)
+
+    def training_execution(self) -> Execution:
+        """How training runs the experts: grouped convolutions for U-Net experts (the loop's
+        forward + backward took ~18 % longer at the `lowdim` training shape), the loop for DiT
+        experts (stacking the weights every step measured slower than the loop there)."""
+        return "grouped" if self.config.denoiser == "unet" and len(self.frames) > 1 else "loop"
 
     # ------------------------------------------------------------------ training
     def _check_action(self, action: Any, batch: int) -> torch.Tensor:
@@ -282,7 +295,7 @@ class MoFPolicy(nn.Module):
         return action
 
     def denoising_terms(
-        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: Execution = "loop"
+        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: Execution | None = None
     ) -> DenoisingTerms:
         """One training-style noising of a batch (x0 in the canonical frame, ε ~ N(0, I), k ~ U)
         and every prediction the losses compare: what `compute_loss` and the per-expert error
@@ -297,7 +310,7 @@ class MoFPolicy(nn.Module):
         plan = ops.plan(T_experts, self.frames)
         x0 = self._normalizer.normalize(transform_state(action, T_canonical, self.layout, validate=False), self.canonical, validate=False)  # type: ignore[union-attr]
         x_k, eps, k = sample_training_noise(self.scheduler, x0, generator)
-        eps_m = self.expert_predictions(self._expert_inputs(x_k, plan), k, cond, execution)
+        eps_m = self.expert_predictions(self._expert_inputs(x_k, plan), k, cond, execution or self.training_execution())
         eps_c = self.expert_noises_to_canonical(eps_m, plan)
         w = self._weights(router_cond, k, x0)
         fused = torch.einsum("be,ebhd->bhd", w, eps_c)
@@ -305,13 +318,14 @@ class MoFPolicy(nn.Module):
                               plan=plan)
 
     def compute_loss(
-        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: Execution = "loop"
+        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None, execution: Execution | None = None
     ) -> dict[str, torch.Tensor]:
         """{loss, loss_mix, loss_aux} for a batch of observation windows and raw base-frame chunks.
 
-        Training runs the experts as the loop by default: with a training batch the products are
-        no longer skinny, and on this CPU the loop's forward + backward measured faster (small
-        preset, batch 64: 0.52 s vs 0.66 s per step) than stacking the weights every step."""
+        The experts run as `training_execution` unless told otherwise: with a training batch the
+        products are no longer skinny, and stacking the weights every step measured slower than
+        the loop (small preset, batch 64: 0.66 s vs 0.52 s per step); grouped convolutions are
+        faster than both for U-Net experts."""
         t = self.denoising_terms(batch, generator, execution)
         loss_mix = F.mse_loss(t.fused, t.eps)
         if self.config.lambda_aux > 0:
@@ -369,8 +383,9 @@ class MoFPolicy(nn.Module):
             w = self._weights(router_cond, k, like)
             return torch.einsum("be,ebhd->bhd", w, eps_c), w
 
-        result = fused_sample(self.scheduler, predictor, (b, self.config.horizon, self.layout.dim), n_steps,
-                              generator=generator, device=cond.device, timesteps=timesteps)
+        with ex.pinned() if ex is not None else contextlib.nullcontext():
+            result = fused_sample(self.scheduler, predictor, (b, self.config.horizon, self.layout.dim), n_steps,
+                                  generator=generator, device=cond.device, timesteps=timesteps)
         x = self._normalizer.unnormalize(result.x0, self.canonical, validate=False)  # type: ignore[union-attr]
         actions = transform_state(x, invert_transforms(T_canonical), self.layout, validate=False)
         weights = result.weights if reported is None else reported[:, None].expand(b, n_steps, reported.shape[-1])

@@ -73,6 +73,27 @@ def test_cached_weights_follow_parameter_updates() -> None:
         assert (again - loop_unet(nets, x, 3, c)).abs().max() <= 1e-4
 
 
+def test_pinned_weights_are_checked_once_and_equal_the_unpinned_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    nets = experts(2)
+    stacked = StackedUnet1D(nets)
+    x, c = torch.randn(2, 1, 8, 20), torch.randn(2, 1, 24)
+    reads = []
+    key = stacked._param_key
+    monkeypatch.setattr(stacked, "_param_key", lambda: reads.append(1) or key())
+    with torch.no_grad():
+        free = [stacked(x, k, c) for k in (3, 9)]
+        n_free = len(reads)
+        reads.clear()
+        with stacked.pinned():
+            pinned = [stacked(x, k, c) for k in (3, 9)]
+        assert len(reads) == 1 < n_free  # one check at entry; each unpinned call checks ~3 times
+        assert all(torch.equal(a, b) for a, b in zip(free, pinned))
+        # outside the block the check is back: a replaced storage is rebuilt, not served stale
+        nets[0].final_conv[1].weight.data = nets[0].final_conv[1].weight.data * 2.0
+        assert (stacked(x, 3, c) - loop_unet(nets, x, 3, c)).abs().max() <= 1e-4
+        assert (stacked(x, 3, c) - free[0]).abs().max() > 1e-3
+
+
 def test_cached_weights_follow_replaced_parameters_and_modules() -> None:
     """The cache check reads a stored module list (not the module tree) between registrations:
     a new Parameter object (by ``setattr`` or written into ``_parameters``), a new submodule,

@@ -153,11 +153,22 @@ def test_batched_experts_equal_the_loop(variant: str | None) -> None:
         w = outs["batched"].router_weights
         assert (w - 0.25).abs().max() > 1e-3 and (w[:, 0] - w[:, -1]).abs().max() > 1e-5
     losses = {}
-    for ex in ("loop", "batched"):
+    for ex in ("loop", "batched", "grouped"):
         with torch.no_grad():
             losses[ex] = policy.compute_loss(batch, generator=torch.Generator().manual_seed(3), execution=ex)
-    for k in ("loss_mix", "loss_aux"):
-        assert abs(float(losses["loop"][k]) - float(losses["batched"][k])) <= 1e-4 * (1 + abs(float(losses["loop"][k])))
+    for ex in ("batched", "grouped"):
+        for k in ("loss_mix", "loss_aux"):
+            assert abs(float(losses["loop"][k]) - float(losses[ex][k])) <= 1e-4 * (1 + abs(float(losses["loop"][k])))
+    # training's default is the grouped path, with the same gradients as the loop
+    assert policy.training_execution() == "grouped"
+    grads = {}
+    for ex in ("loop", None):
+        policy.zero_grad()
+        policy.compute_loss(batch, generator=torch.Generator().manual_seed(3), execution=ex)["loss"].backward()
+        grads[ex] = [p.grad.clone() for p in policy.denoisers.parameters() if p.grad is not None]
+    assert len(grads[None]) == len(grads["loop"]) == len(list(policy.denoisers.parameters()))
+    for a, b in zip(grads[None], grads["loop"], strict=True):
+        assert (a - b).abs().max() <= 1e-4 * max(1.0, float(b.abs().max()))
 
 
 def _rigid(seed: int) -> torch.Tensor:

@@ -27,3 +27,16 @@ def test_wrench_is_zero_in_free_space_and_weighs_the_lifted_tray(make_env) -> No
     tray = env.model.body("tray").id
     mass = env.model.body_subtreemass[tray]
     assert np.allclose(total, [0.0, 0.0, -mass * 9.81], atol=0.15 * mass * 9.81), total
+
+
+def test_both_hands_in_one_pass_equal_each_hand_alone(make_env) -> None:
+    env = make_env("lift_tray")
+    env.reset(seed=5)
+    config = ClosedLoopConfig(action_dt=ACTION_DT, zero_latency=True, stop_on_success=False, stop_when_finished=True)
+    ClosedLoop("lift_tray", ScriptedPolicy("lift_tray", action_dt=ACTION_DT), config, env=env).run_episode(5)
+    assert env.data.ncon > 0
+    both = env.wrench.compute_both(env.data)
+    for k, side in enumerate(("left", "right")):
+        force, torque = env.wrench.compute(env.data, side)
+        assert np.array_equal(both[6 * k : 6 * k + 3], force) and np.array_equal(both[6 * k + 3 : 6 * k + 6], torque)
+    assert np.linalg.norm(both[:3]) > 1.0 and np.linalg.norm(both[6:9]) > 1.0  # the tray is held by both hands
