@@ -15,7 +15,12 @@ config/controller.yaml with ``--ros-args --params-file``. The timer runs on the 
 ``use_sim_time:=true`` makes the controller follow /clock.
 
 The node converts messages (mof_ros.messages) and calls the core; a message the converters refuse
-is reported to the core, which holds the robot and says why on /wbc/status.
+is reported to the core, which holds the robot and says why on /wbc/status. Every input is first
+shown to the core with the node's clock (`WholeBodyController.from_before_rewind`): a clock gone
+back (a simulator reset) starts the new episode at once, and a message sent before the rewind and
+delivered after it (a wrench, joint states, odometry or a chunk stamped on the old clock, so "in
+the future") is dropped with a DEBUG line, counted in ``controller.leftovers``; a future stamp
+the rewind does not explain is refused and logged as ever.
 
 Threads: one. The timer, /clock, the subscriptions and the service run on a
 `SingleThreadedExecutor`, so every call into the core is atomic without a lock. Each input callback
@@ -58,6 +63,8 @@ from mof_ros.runtime import run_node
 _NUMBERS = re.compile(r"-?\d+(\.\d+)?")
 #: Bytes a serialized chunk may take beyond its float32 actions (header, frame ids, channel names).
 _CHUNK_OVERHEAD_BYTES = 64 * 1024
+#: Odometry readings the subscription queues (0.64 s at 100 Hz; the core keeps as many early ones).
+_ODOM_QUEUE = 64
 
 
 class ControllerNode(Node):
@@ -76,7 +83,13 @@ class ControllerNode(Node):
         self.create_subscription(ActionChunk, "/mof/action_chunk", self._on_chunk_bytes, reliable, raw=True)
         sensor_qos = qos_profile_sensor_data
         self.create_subscription(JointState, "/joint_states", self._on_joint_states, sensor_qos)
-        self.create_subscription(Odometry, "/odom", self._on_odom, sensor_qos)
+        # Odometry keeps more than the sensor profile's 5 readings: a chunk is anchored at the
+        # reading of its stamp, and an executor held up for longer than 5 readings (a loaded
+        # machine, right after a reset when the simulator runs on without waiting for commands)
+        # lost it: "no odometry at t=0.550: the history starts at 0.590", a replan period held.
+        odom_qos = QoSProfile(history=sensor_qos.history, depth=_ODOM_QUEUE, reliability=sensor_qos.reliability,
+                              durability=sensor_qos.durability)
+        self.create_subscription(Odometry, "/odom", self._on_odom, odom_qos)
         self.create_subscription(WrenchStamped, "/left_ee/wrench", self._on_left_wrench, sensor_qos)
         self.create_subscription(WrenchStamped, "/right_ee/wrench", self._on_right_wrench, sensor_qos)
         self.command_pub = self.create_publisher(JointState, "/wbc/joint_command", reliable)
@@ -132,6 +145,8 @@ class ControllerNode(Node):
         except ValueError as exc:
             self._refuse_chunk(str(exc))
             return
+        if self._from_before_rewind("chunk", ns_to_seconds(chunk.stamp_ns)):
+            return
         reason = self.controller.submit_chunk(chunk, self._now())
         if reason:
             self.get_logger().warn(f"action chunk refused: {reason}")
@@ -142,7 +157,9 @@ class ControllerNode(Node):
         except ValueError as exc:
             self.controller.input_fault("joint_states", str(exc))
             return
-        self.controller.set_joint_state(ns_to_seconds(data.stamp_ns), data.names, data.position)
+        stamp = ns_to_seconds(data.stamp_ns)
+        if not self._from_before_rewind("joint_states", stamp):
+            self.controller.set_joint_state(stamp, data.names, data.position)
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
@@ -150,7 +167,9 @@ class ControllerNode(Node):
         except ValueError as exc:
             self.controller.input_fault("odom", str(exc))
             return
-        self.controller.set_odom(ns_to_seconds(data.stamp_ns), data.pose)
+        stamp = ns_to_seconds(data.stamp_ns)
+        if not self._from_before_rewind("odom", stamp):
+            self.controller.set_odom(stamp, data.pose)
 
     def _on_left_wrench(self, msg: WrenchStamped) -> None:
         self._on_wrench("left", msg)
@@ -168,7 +187,21 @@ class ControllerNode(Node):
         if msg.header.frame_id not in (expected, ""):
             self.controller.input_fault(f"{side}_wrench", f"frame_id {msg.header.frame_id!r}, expected {expected!r}")
             return
-        self.controller.set_wrench(side, ns_to_seconds(stamp_ns), wrench[:3], wrench[3:])
+        stamp = ns_to_seconds(stamp_ns)
+        if not self._from_before_rewind(f"{side}_wrench", stamp):
+            self.controller.set_wrench(side, stamp, wrench[:3], wrench[3:])
+
+    def _from_before_rewind(self, source: str, stamp: float) -> bool:
+        """Whether the core takes this input for a leftover from before a clock rewind (module
+        doc): then it is dropped, with a DEBUG line."""
+        now = self._now()
+        if not self.controller.from_before_rewind(source, stamp, now):
+            return False
+        self.get_logger().debug(
+            f"dropped {source} stamped {stamp:.3f} s, {stamp - now:.3f} s ahead of the clock: sent before it went "
+            f"back from {self.controller.leftovers.before:.3f} s (leftovers so far {self.controller.leftovers.total})"
+        )
+        return True
 
     def _on_reset_guard(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         was = self.controller.guard.latched

@@ -22,7 +22,18 @@ Per cycle (DESIGN.md, "The loop"):
 
 A chunk identical to the last accepted one (stamp, dt, channels and actions: a redelivery) is
 ignored; a chunk stamped up to ``future_tolerance_s`` ahead of the newest odometry (a clock
-offset) is anchored at the newest base pose.
+offset) is anchored at the newest base pose. Before the first cycle the clock a chunk arrives
+at may not have started (a node on sim time reads 0 until its first /clock, and the policy's
+first chunk, planned on the simulator's clock, can come before it): a chunk then stamped ahead of
+it by more than the tolerance is checked at once for its form and judged against the clock
+(timing, anchoring) by the first cycle, not refused.
+
+Clock rewinds (a simulator reset): the clock of the first input or cycle that shows it going back
+starts the new episode at once (`note_clock`: histories cleared, `reset_time`), so a chunk of the
+new episode that arrives before the next cycle is judged on the new clock, not refused as out of
+order against the old one. Messages sent before the rewind and delivered after it (stamped on the
+old clock, so "in the future") are leftovers: `from_before_rewind` tells them from genuinely
+future-stamped ones (`mof_core.control.rewind`), and the caller drops them quietly.
 
 Modes, by precedence: ``latched`` > ``holding`` > ``idle`` (no chunk received yet) > ``tracking``.
 Every non-tracking cycle commands zero velocity with the grippers at their last command; before
@@ -54,6 +65,7 @@ from mof_core.control.ik_qp import N_BASE, QP_JOINTS, IKResult, WholeBodyIK
 from mof_core.control.latency import CommandHistory
 from mof_core.control.lowpass import PoseLowPass, VectorLowPass
 from mof_core.control.odom_history import OdomHistory
+from mof_core.control.rewind import RewindLeftovers
 from mof_core.control.scheduler import VALUES, TargetQueue
 
 #: what the controller is doing this cycle (`ControlOutput.mode`, /wbc/status mode)
@@ -178,6 +190,12 @@ class WholeBodyController:
         self._mode = IDLE
         self._reason = ""
         self._last_now = -math.inf
+        #: A chunk that arrived before the first cycle, to be judged by it (module doc).
+        self._unjudged: ActionChunkData | None = None
+        #: The status reason of the first cycle after a rewind an input noticed ("": none).
+        self._rewind_reason = ""
+        #: Messages from before a clock rewind (`from_before_rewind`), counted by source.
+        self.leftovers = RewindLeftovers(config.scheduler.future_tolerance_s)
         # Per-cycle buffers.
         self.output = ControlOutput()
         # Views into one row the scheduler fills with a single multiply-add.
@@ -366,18 +384,23 @@ class WholeBodyController:
         A refused chunk holds the robot until a valid chunk arrives. An exact duplicate of the last
         accepted chunk (a redelivery) is ignored and returns "".
         """
+        self.note_clock(now)
         if self._is_duplicate(chunk):
             self.duplicate_chunks += 1
             return ""
         try:
             decoded = decode_chunk(chunk, self.config.scheduler)
+            if self._last_now == -math.inf and decoded.stamp - now > self.config.scheduler.future_tolerance_s:
+                # ahead of a clock that may not have started (no cycle yet): the first cycle judges it
+                self._unjudged = chunk
+                return ""
             self.queue.check_timing(decoded.stamp, decoded.times, now)
             if decoded.stamp < self._odom_jump_stamp:
                 raise ChunkRejected(
                     f"chunk stamped {decoded.stamp:.3f}, before the odometry jump at {self._odom_jump_stamp:.3f}: "
                     "its base frame is in the old odometry"
                 )
-            if decoded.stamp <= now and self._odometry_behind(decoded.stamp):
+            if self._odometry_behind(decoded.stamp, now):
                 # The odometry of the chunk's stamp is still on its way (the odometry stream lags
                 # the policy's): keep tracking the current chunk and anchor this one once it is
                 # in (`_anchor_pending`), instead of refusing it and holding for a replan period.
@@ -397,15 +420,15 @@ class WholeBodyController:
     def _is_duplicate(self, chunk: ActionChunkData) -> bool:
         return self._last_chunk is not None and chunk == self._last_chunk  # every field, actions bitwise
 
-    def _odometry_behind(self, stamp: float) -> bool:
+    def _odometry_behind(self, stamp: float, now: float) -> bool:
         """Whether odometry at ``stamp`` has not arrived yet: none at all (a policy that starts
         planning before the controller's first odometry reading: refusing its chunk would hold
-        the robot for a whole replan period), or the newest reading older than the stamp by more
-        than the lookup tolerance. Only for a stamp not ahead of the controller's clock: one
-        ahead of it is a clock offset (`_anchor_pose`)."""
+        the robot for a whole replan period), or, for a stamp not ahead of the controller's clock
+        ``now``, the newest reading older than the stamp by more than the lookup tolerance (a
+        stamp ahead of the clock is a clock offset: `_anchor_pose`)."""
         if len(self.odom) == 0:
             return True
-        return stamp - self.odom.latest_time > self.config.inputs.odom_lookup_tolerance_s
+        return stamp <= now and stamp - self.odom.latest_time > self.config.inputs.odom_lookup_tolerance_s
 
     def _queue_anchored(self, decoded: DecodedChunk, now: float) -> None:
         """Anchor a decoded chunk in odom at its stamp and queue it (raises ChunkRejected)."""
@@ -426,7 +449,7 @@ class WholeBodyController:
         pending = self._pending
         if pending is None:
             return
-        if self._odometry_behind(pending.stamp):
+        if self._odometry_behind(pending.stamp, now):
             late = now - pending.stamp
             timeout = self.config.scheduler.chunk_timeout_s
             if late > timeout:
@@ -457,6 +480,31 @@ class WholeBodyController:
     def reset_guard(self) -> None:
         """/wbc/reset_guard: release the latched wrench guard."""
         self.guard.reset()
+
+    # ------------------------------------------------------------------------------ clock rewinds
+    def note_clock(self, now: float) -> bool:
+        """The clock ``now`` at an input's arrival (or a cycle). Earlier than the last cycle's, it
+        went back (a simulator reset): the histories are cleared at once (`reset_time`), the next
+        cycle holds idle with the reason, and `from_before_rewind` can tell the old clock's
+        leftovers. True when it went back."""
+        if not now < self._last_now:
+            return False
+        before = self._last_now
+        self.reset_time(now)
+        self._last_now = now
+        self.leftovers.rewound(before, now)
+        self._rewind_reason = f"clock jumped back to {now:.3f} s: chunk and odometry histories cleared"
+        return True
+
+    def from_before_rewind(self, source: str, stamp: float, now: float) -> bool:
+        """Whether a message of ``source`` (as in `input_fault`) stamped ``stamp`` and received at
+        ``now`` was sent before a clock rewind and is to be dropped (counted in
+        ``leftovers.dropped``): ahead of the new clock by more than the future tolerance, right
+        after the rewind, before its source sent anything on the new clock, and not beyond the
+        old clock (`mof_core.control.rewind`). A message stamped ahead of the clock outside that
+        is refused by the usual rules. Notes the clock first (`note_clock`)."""
+        self.note_clock(now)
+        return self.leftovers.is_leftover(source, stamp, now)
 
     # ------------------------------------------------------------------------------ cycle
     def _stamp_fault(self, what: str, stamp: float, now: float, timeout: float, timeout_name: str) -> str:
@@ -541,6 +589,7 @@ class WholeBodyController:
         self._wrench_stamp[:] = -math.inf
         self._chunk_fault = ""
         self._pending = None
+        self._unjudged = None
         self._odom_jump = ""
         self._odom_jump_stamp = -math.inf
         self._last_chunk = None
@@ -557,11 +606,15 @@ class WholeBodyController:
     def step(self, now: float) -> ControlOutput:
         """One control cycle at time ``now`` (s, the clock the stamps use)."""
         cfg = self.config
-        if now < self._last_now:
-            self.reset_time(now)
-            self._last_now = now
-            return self._hold(now, IDLE, f"clock jumped back to {now:.3f} s: chunk and odometry histories cleared")
+        self.note_clock(now)
+        first = self._last_now == -math.inf
         self._last_now = now
+        if self._rewind_reason:
+            reason, self._rewind_reason = self._rewind_reason, ""
+            return self._hold(now, IDLE, reason)
+        if first and self._unjudged is not None:  # a chunk that came before this first cycle
+            chunk, self._unjudged = self._unjudged, None
+            self.submit_chunk(chunk, now)
         self._anchor_pending(now)
         # 1. Guard: every reading was judged on arrival (set_wrench).
         if self.guard.latched:

@@ -437,6 +437,84 @@ def test_odometry_of_the_new_episode_that_came_before_the_jump_anchors_its_first
     assert controller.odom.latest_time == pytest.approx(0.58)
 
 
+def test_a_chunk_ahead_of_a_clock_that_has_not_started_is_judged_by_the_first_cycle() -> None:
+    """`mof sim`: the policy plans its first chunk (stamped 0.54 on the simulator's clock) before
+    controller_node has its first /clock, whose sim clock reads 0 until then. The chunk was
+    refused, "chunk stamped 0.540 s in the future", and the robot held until the next chunk. The
+    first cycle, on the clock that has started, judges it instead."""
+    controller, robot = make()
+    assert controller.submit_chunk(home_chunk(0.54), 0.0) == ""
+    robot.feed(0.52)
+    controller.step(0.52)
+    t = robot.run(0.52, 3, DT)
+    assert controller.mode == TRACKING, controller.output.status.reason
+    # a chunk too far ahead of the started clock is still refused, at that first cycle
+    late, robot = make()
+    assert late.submit_chunk(home_chunk(t + 0.6), 0.0) == ""
+    robot.feed(t)
+    out = late.step(t)
+    assert out.status.mode == HOLDING and "0.600 s in the future" in out.status.reason, out.status.reason
+    # and one that is malformed is refused at once
+    far = home_chunk(0.54, move=lambda i: np.array([10.0, 0.0, 0.0]))
+    assert "max_target_distance_m" in make()[0].submit_chunk(far, 0.0)
+
+
+def test_the_new_episodes_first_chunk_before_the_cycle_that_notices_the_rewind_is_accepted() -> None:
+    """After a reset the node's clock reads the new episode's time (0.56) while its last cycle
+    was at 20.05, and the policy's first chunk of the episode (0.55) can be handled before the
+    next cycle (the node stalled while the simulator ran on). It was refused "out-of-order chunk:
+    stamp 0.550 is not newer than the last accepted 20.000" (a replan period of holding): the
+    chunk's clock starts the new episode at once."""
+    controller, robot = make()
+    t = start_tracking(controller, robot, t=20.0)
+    robot.base = planar_pose(0.3, -0.1, 0.2)  # the new episode's base pose
+    assert t > 20.0 and controller.submit_chunk(home_chunk(0.55), 0.56) == ""
+    robot.feed(0.56)
+    out = controller.step(0.57)
+    assert out.status.mode == IDLE and "clock jumped back to 0.560" in out.status.reason
+    robot.run(0.57, 2, DT)
+    assert controller.mode == TRACKING, controller.output.status.reason
+    left = ee_poses(pinocchio_model(), home_positions())[0]
+    np.testing.assert_allclose(controller.queue.positions[0, 0], (robot.base @ left)[:3, 3], atol=1e-9)
+
+
+def test_leftovers_from_before_a_rewind_are_dropped_and_a_future_stamp_otherwise_still_holds() -> None:
+    """A wrench, a chunk, joint states and odometry sent before a reset and delivered after the
+    clock went back are leftovers (dropped, counted), not "stamped 19.4 s in the future" holds;
+    a future stamp the rewind does not explain is refused and holds as ever."""
+    controller, robot = make()
+    t = start_tracking(controller, robot, t=20.0)
+    robot.run(t, 5, DT)
+    old = t + 5 * DT
+    assert controller.from_before_rewind("right_wrench", old + DT, 0.56)  # the clock went back: noticed here
+    assert controller.from_before_rewind("chunk", old, 0.56)
+    assert controller.from_before_rewind("joint_states", old + DT, 0.56)
+    assert controller.from_before_rewind("odom", old + DT, 0.56)
+    assert controller.leftovers.dropped == {"right_wrench": 1, "chunk": 1, "joint_states": 1, "odom": 1}
+    # messages on the new clock are used
+    assert not controller.from_before_rewind("right_wrench", 0.56, 0.56)
+    robot.feed(0.56)
+    assert "clock jumped back" in controller.step(0.56).status.reason
+    assert controller.submit_chunk(home_chunk(0.56), 0.56) == ""
+    robot.run(0.56, 3, DT)
+    assert controller.mode == TRACKING, controller.output.status.reason
+    # the wrench stream caught up: a stamp 5 s ahead now is a fault, refused and holding
+    assert not controller.from_before_rewind("right_wrench", 5.6, 0.6)
+    controller.set_wrench("right", 5.6, np.zeros(3), np.zeros(3))
+    out = controller.step(0.6)
+    assert out.status.mode == HOLDING and "right wrench is stamped 5.000 s in the future" in out.status.reason
+    # so is a chunk stamped beyond the old clock, right after another rewind
+    robot.run(0.6, 3, DT)
+    assert controller.mode == TRACKING, controller.output.status.reason
+    assert not controller.from_before_rewind("chunk", 30.0, 0.1)
+    assert "in the future" in controller.submit_chunk(home_chunk(30.0), 0.1)
+    # and, without a rewind, any future stamp
+    fresh, robot = make()
+    t = start_tracking(fresh, robot)
+    assert not fresh.from_before_rewind("left_wrench", t + 3.0, t)
+    assert fresh.leftovers.total == 0
+
+
 def test_wrench_filter_slows_the_admittance_but_keeps_its_offset() -> None:
     adm = dataclasses.replace(ControllerConfig().admittance, wrench_filter_hz=2.0)
     filtered, robot_f = make(dataclasses.replace(ControllerConfig(), admittance=adm))

@@ -83,6 +83,62 @@ class SensorBench:
             while time.monotonic() < end:
                 self.executor.spin_once(timeout_sec=0.002)
 
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def clock_only(self) -> None:
+        """Advance sim time by 10 ms publishing /clock only (no sensor reading at it)."""
+        from rosgraph_msgs.msg import Clock
+
+        from mof_ros import messages
+
+        self.t += 0.01
+        clock = Clock()
+        clock.clock = messages.ns_to_stamp(self.ns)
+        self.pub["clock"].publish(clock)
+        self.spin(0.3)
+
+    def send(self, t: float, *streams: str) -> None:
+        """Publish the readings of ``streams`` (``joints``, ``odom``, ``left``, ``right``) stamped ``t``."""
+        from mof_ros import messages
+        from tests.control.helpers import STATE_JOINTS
+
+        ns = round(t * 1e9)
+        make = {
+            "joints": lambda: messages.joint_state_to_msg(STATE_JOINTS, self.joints, None, ns),
+            "odom": lambda: messages.odometry_to_msg(np.eye(4), np.zeros(3), np.zeros(3), ns),
+            "left": lambda: messages.wrench_to_msg(np.zeros(3), np.zeros(3), ns, "left_ee"),
+            "right": lambda: messages.wrench_to_msg(self.right_force, np.zeros(3), ns, "right_ee"),
+        }
+        for stream in streams:
+            self.pub[stream].publish(make[stream]())
+        self.spin(0.3)
+
+    def chunk_at(self, t: float) -> Any:
+        saved, self.t = self.t, t
+        try:
+            return self.home_chunk()
+        finally:
+            self.t = saved
+
+    def matched(self, *publishers: str, seconds: float = 30.0) -> None:
+        """Until each of ``publishers`` has a subscriber (controller_node's)."""
+        deadline = time.monotonic() + seconds
+        while any(self.pub[p].get_subscription_count() == 0 for p in publishers):
+            assert time.monotonic() < deadline, f"no subscriber for {publishers}"
+            self.spin(0.05)
+
+    def log_shows(self, text: str, seconds: float = 10.0) -> bool:
+        """Whether the node's log shows ``text`` within ``seconds`` (spinning meanwhile)."""
+        deadline = time.monotonic() + seconds
+        while text not in read_logs(self.logs):
+            if time.monotonic() > deadline:
+                return False
+            self.spin(0.05)
+        return True
+
     def wait_for(self, mode: str, reason: str = "", seconds: float = 30.0) -> Any:
         """Tick until the latest status is in ``mode`` with ``reason`` in its reason. On a loaded
         machine a message can reach the node late, so another input's timeout may be the first
@@ -209,6 +265,76 @@ def test_controller_node_modes_guard_and_sim_time(ros_env, ros_domain_id, tmp_pa
             assert len(commands) == sent
             bench.pub["chunk"].publish(bench.home_chunk(drift_x_per_step=0.004))
             bench.wait_for("tracking")
+    assert "Traceback" not in read_logs(logs)
+
+
+def test_a_chunk_before_the_first_clock_is_judged_once_the_clock_runs(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`mof sim` starting: the policy, which already has the simulator's /clock, plans its first
+    chunk (stamped 0.54) before controller_node has had any /clock, so the node's sim clock reads
+    0. It was refused, "chunk stamped 0.540 s in the future", and the robot held until the next
+    chunk, a replan period later; the node's first cycle on the running clock judges it now."""
+    logs = tmp_path / "logs"
+    with processes([executable("controller_node"), *CONTROLLER_CMD], env=ros_env, log_dir=logs):
+        wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)
+        with RosProbe(ros_domain_id, "controller_probe") as probe:
+            bench = SensorBench(probe, logs, t0=0.54)
+            bench.matched("chunk")
+            bench.pub["chunk"].publish(bench.home_chunk())  # no /clock yet
+            bench.spin(1.0)
+            bench.t = 0.50  # the simulator's first tick after its boot settling
+            bench.wait_for("tracking")
+    text = read_logs(logs)
+    assert "action chunk refused" not in text and "in the future" not in text, text
+    assert "Traceback" not in text
+
+
+def test_after_a_clock_rewind_the_new_episode_is_tracked_and_old_messages_are_dropped_quietly(  # type: ignore[no-untyped-def]
+        ros_env, ros_domain_id, tmp_path) -> None:
+    """A simulator reset rewinds /clock (from ~10.1 s to 1.0 s here), and two kinds of message
+    cross it. The new episode's first chunk can be handled after the clock went back but before
+    the cycle that noticed it: it was refused "out-of-order chunk: stamp 1.000 is not newer than
+    the last accepted 10.0…", and the robot held for a replan period. Messages sent before the
+    reset and delivered after it are stamped on the old clock: the policy's last chunk was refused
+    "chunk stamped 9.1 s in the future", and a wrench or joint state held the robot for a cycle
+    with a WARN ("joint states are stamped 9.1 s in the future"). Now the chunk is tracked and the
+    leftovers are dropped with a DEBUG line; a future stamp outside a reset is still refused and
+    logged."""
+    logs = tmp_path / "logs"
+    debug = [*CONTROLLER_CMD, "--log-level", "controller_node:=debug"]
+    with processes([executable("controller_node"), *debug], env=ros_env, log_dir=logs):
+        wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)
+        with RosProbe(ros_domain_id, "controller_probe") as probe:
+            bench = SensorBench(probe, logs, t0=10.0)
+            bench.wait_for("idle", "no action chunk")
+            bench.pub["chunk"].publish(bench.home_chunk())
+            bench.wait_for("tracking")
+            bench.tick(10)
+            old = bench.t
+            # the reset: /clock and the new episode's first odometry at 1.00, then the policy's last
+            # chunk of the old episode (still in flight) and its first of the new one, before the
+            # node's next cycle (due one period after the jump)
+            bench.t = 0.99
+            bench.clock_only()
+            bench.send(bench.t, "odom")
+            bench.pub["chunk"].publish(bench.chunk_at(old + 0.01))
+            bench.pub["chunk"].publish(bench.home_chunk())
+            bench.spin(0.5)
+            bench.clock_only()  # 1.01: a cycle
+            # readings sent before the reset, delivered after the cycle went back, before any new one
+            bench.send(old + 0.01, "joints", "left", "right")
+            bench.clock_only()  # 1.02: a cycle with no new reading of them
+            bench.wait_for("tracking")
+            text = read_logs(logs)
+            assert "action chunk refused" not in text and "in the future" not in text, text
+            for source in ("chunk", "joint_states", "left_wrench", "right_wrench"):
+                assert f"dropped {source} stamped {old + 0.01:.3f} s" in text, text
+            # outside a reset a future stamp is refused and logged as ever
+            bench.tick(60)
+            bench.pub["chunk"].publish(bench.chunk_at(bench.t + 3.0))
+            assert bench.log_shows("action chunk refused: chunk stamped 3.000 s in the future"), read_logs(logs)
+            bench.send(bench.t + 3.0, "right")
+            bench.clock_only()
+            assert bench.log_shows("holding: right wrench is stamped 2.990 s in the future"), read_logs(logs)
     assert "Traceback" not in read_logs(logs)
 
 

@@ -201,15 +201,22 @@ def test_a_scripted_run_on_the_exported_domain_counts_what_the_recording_shows(
     # a clean stop: no "exception was never retrieved" in this process or a node
     assert NOISE not in err and not any(NOISE in text for text in logs.values())
     assert "Traceback" not in err + "".join(logs.values())
-    # chunks planned on the clock before a reset are dropped by the policy (a recorded main-job run
-    # once had 77 refused after its resets); one already in flight when the clock rewinds can still
-    # arrive, and the controller refuses it: at most that one per reset (the first reason in a CI
-    # run: "chunk stamped 7.010 s in the future", with a wrench from before the rewind)
-    # counted as refusals ("action chunk refused: …"), not log lines: the same refusal is logged
-    # again when it turns the mode to holding ("holding: chunk refused: …", a CI run saw both)
-    future = [line for line in logs["controller_node"].splitlines()
-              if "action chunk refused: chunk stamped" in line and "in the future" in line]
-    assert len(future) <= result["episodes"] - 1, future
+    # no chunk refused and nothing held "in the future", across the start and every reset. Chunks
+    # planned on the clock before a reset are dropped by the policy (a recorded main-job run once had
+    # 77 refused after its resets); what was already in flight when the clock rewound (a chunk, a
+    # wrench, stamped on the old clock) is dropped by the controller as a leftover, quietly (a CI
+    # run: "chunk stamped 7.010 s in the future", "right wrench is stamped 7.000 s in the future").
+    # The policy's first chunk can reach the controller before the controller's first /clock (its
+    # sim clock then reads 0: "chunk stamped 0.540 s in the future"), and the new episode's first
+    # chunk before the cycle that notices the rewind ("out-of-order chunk: stamp 0.550 is not newer
+    # than the last accepted 6.950"): both are tracked (tests/ros/test_controller_node.py). Counted
+    # in refusals ("action chunk refused: …") and in holds, whose reason repeats a refusal
+    # ("holding: chunk refused: …") or names a sensor ("holding: joint states are stamped …").
+    controller_log = logs["controller_node"].splitlines()
+    refused = [line for line in controller_log if "action chunk refused" in line or "holding: chunk refused" in line]
+    assert not refused, refused
+    future = [line for line in controller_log if "in the future" in line]
+    assert not future, future
 
 
 def test_a_sigkilled_mof_sim_leaves_no_node_running(ros_env: dict[str, str], ros_domain_id: int,
