@@ -639,11 +639,14 @@ class WholeBodyController:
         q[3:7] = self._odom_quat
         joints = self._joints_now
         joints[:] = self._joint_positions
-        if self.history is not None:
-            joints += self.history.joint_motion(self._joint_stamp, now)
+        history = self.history
+        if history is not None and history.pending(self._joint_stamp, now):
+            joints += history.joint_motion(self._joint_stamp, now)
+        if history is not None and history.pending(self._odom_stamp, now):
+            # (Without a pending command, lockstep, both corrections are zero: skipped.)
             qx, qy, qz, qw = self._odom_quat
             yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-            dp, dyaw = self.history.base_motion(self._odom_stamp, now, yaw)
+            dp, dyaw = history.base_motion(self._odom_stamp, now, yaw)
             if dyaw != 0.0 or dp.any():
                 q[:2] += dp
                 turn = pin.Quaternion(math.cos(0.5 * dyaw), 0.0, 0.0, math.sin(0.5 * dyaw))  # w, x, y, z

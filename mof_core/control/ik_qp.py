@@ -201,6 +201,7 @@ class WholeBodyIK:
         self.torso_limit = np.array([config.torso_base_limit_x_m, config.torso_base_limit_y_m])
         self.ee_poses = [pin.SE3.Identity(), pin.SE3.Identity()]
         self.torso_offset = np.zeros(2)
+        self._torso_rel = np.zeros(2)
         self._previous_targets = [pin.SE3.Identity(), pin.SE3.Identity()]
         # p* of the torso–base bound: the offset at the nominal torso posture.
         q0 = pin.neutral(model)
@@ -303,10 +304,14 @@ class WholeBodyIK:
         if previous_velocity is not None:
             # |x − x₀| ≤ a_max dt², clipped into the box: lo = clip(x₀ − d, box), hi = clip(x₀ + d, box).
             np.multiply(previous_velocity, dt, out=self._x_prev)
+            # (np.maximum then np.minimum: np.clip's own arithmetic, without its Python wrapper.)
+            lower, upper = self.lower[:N_VARS], self.upper[:N_VARS]
             np.subtract(self._x_prev, self._acc_dt2, out=self._window)
-            np.clip(self._window, box_lo, box_hi, out=self.lower[:N_VARS])
+            np.maximum(self._window, box_lo, out=lower)
+            np.minimum(lower, box_hi, out=lower)
             np.add(self._x_prev, self._acc_dt2, out=self._window)
-            np.clip(self._window, box_lo, box_hi, out=self.upper[:N_VARS])
+            np.maximum(self._window, box_lo, out=upper)
+            np.minimum(upper, box_hi, out=upper)
         # Torso–base displacement rows. The base moves torso and base alike and the arms sit
         # above the torso frame: only the torso joints change the offset.
         base = data.oMf[self.base_frame]
@@ -315,7 +320,7 @@ class WholeBodyIK:
         np.matmul(Rb_xy, data.oMf[self.torso_frame].translation - base.translation, out=p)
         J_t = pin.getFrameJacobian(model, data, self.torso_frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         np.matmul(Rb_xy, J_t[:3, self._torso_cols], out=self.A[0:2, self._torso])
-        p = p - self.torso_reference
+        p = np.subtract(p, self.torso_reference, out=self._torso_rel)
         # Outside the box (the linearization lets it creep out by a fraction of a mm per cycle)
         # the bound asks to come back by up to TORSO_RECOVERY_M per cycle.
         np.maximum(self.torso_limit - p, -TORSO_RECOVERY_M, out=self.upper[N_VARS : N_VARS + 2])

@@ -49,12 +49,15 @@ class CommandHistory:
         self._joints = np.zeros((size, n_joints))
         self._base = np.zeros((size, 3))
         self._next = 0
+        #: Time of the newest command kept (-inf: none): `pending` answers from it alone.
+        self._newest = -math.inf
 
     def clear(self) -> None:
         """Forget every command (the clock jumped back)."""
         self._times[:] = -math.inf
         self._joints[:] = 0.0
         self._base[:] = 0.0
+        self._newest = -math.inf
 
     def append(self, t: float, joint_velocity: np.ndarray, base_velocity: np.ndarray) -> None:
         """The command computed at cycle time ``t`` (held for one period Δt)."""
@@ -63,6 +66,14 @@ class CommandHistory:
         self._joints[i] = joint_velocity
         self._base[i] = base_velocity
         self._next = (i + 1) % len(self._times)
+        if t > self._newest:
+            self._newest = t
+
+    def pending(self, stamp: float, now: float) -> bool:
+        """False when no command lies in [stamp − τ_c, now), answered without a search: a reading
+        at least as new as the newest command (lockstep, the common case) shows them all.
+        (True may still find none.) Same bounds as `_since`, so False is exact."""
+        return self._newest >= stamp - self.command_latency - 1e-9
 
     def _since(self, stamp: float, now: float) -> np.ndarray:
         """Indices of the commands sent in [stamp − τ_c, now), oldest first."""
@@ -72,17 +83,22 @@ class CommandHistory:
 
     def joint_motion(self, stamp: float, now: float) -> np.ndarray:
         """Σ q̇_k Δt over the commands a reading stamped ``stamp`` does not show yet at ``now``."""
+        if not self.pending(stamp, now):
+            return np.zeros(self._joints.shape[1])
         idx = self._since(stamp, now)
         return self._joints[idx].sum(axis=0) * self.dt
 
     def base_motion(self, stamp: float, now: float, yaw: float) -> tuple[np.ndarray, float]:
         """(Δp (2,) in odom, Δθ) of the base since ``stamp``, starting from heading ``yaw``."""
-        dp = np.zeros(2)
+        if not self.pending(stamp, now):
+            return np.zeros(2), 0.0
+        # Python floats: the same IEEE double operations as on numpy scalars, in the same order.
+        dx = dy = 0.0
         theta = yaw
-        for k in self._since(stamp, now):
-            vx, vy, w = self._base[k]
+        dt = self.dt
+        for vx, vy, w in self._base[self._since(stamp, now)].tolist():
             c, s = math.cos(theta), math.sin(theta)
-            dp[0] += (c * vx - s * vy) * self.dt
-            dp[1] += (s * vx + c * vy) * self.dt
-            theta += w * self.dt
-        return dp, theta - yaw
+            dx += (c * vx - s * vy) * dt
+            dy += (s * vx + c * vy) * dt
+            theta += w * dt
+        return np.array([dx, dy]), theta - yaw

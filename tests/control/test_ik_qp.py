@@ -197,3 +197,29 @@ def test_a_disabled_base_stays_put() -> None:
         assert result.ok, result.reason
         assert not result.velocity[:N_BASE].any()
         assert np.abs(result.velocity[N_BASE:]).max() > 0.0
+
+
+def test_the_acceleration_window_is_clipped_into_the_box_exactly() -> None:
+    """The window's bounds are np.clip(x₀ ∓ a_max dt², box) to the bit (written as maximum then
+    minimum, np.clip's arithmetic without its wrapper), also where the box excludes the window."""
+    model = pinocchio_model()
+    ik = WholeBodyIK(model, IKConfig(), DT)
+    rng = np.random.default_rng(5)
+    n = N_BASE + len(QP_JOINTS)
+    checked = clipped = 0
+    home = full_configuration(model, home_positions(), np.eye(4))
+    for scale in (0.01, 0.1, 1.0, 3.0):
+        for _ in range(10):
+            q = home.copy()
+            q[7:] += rng.normal(scale=0.05, size=q.size - 7)
+            ik.forward(q)
+            previous = rng.normal(scale=scale, size=n)
+            result = ik.solve(q, *random_targets(ik, rng, scale=0.02), previous_velocity=previous)
+            if not result.ok or np.array_equal(ik.lower[:n], ik.box_lower):
+                continue  # failed, or solved again with the box alone
+            x0 = previous * DT
+            assert np.array_equal(ik.lower[:n], np.clip(x0 - ik._acc_dt2, ik.box_lower, ik.box_upper))
+            assert np.array_equal(ik.upper[:n], np.clip(x0 + ik._acc_dt2, ik.box_lower, ik.box_upper))
+            checked += 1
+            clipped += bool((ik.lower[:n] != x0 - ik._acc_dt2).any())
+    assert checked >= 20 and clipped >= 3

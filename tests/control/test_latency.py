@@ -142,3 +142,50 @@ def test_the_configuration_is_validated() -> None:
     with pytest.raises(ValueError, match="latency_compensation"):
         dataclasses.replace(base.inputs, latency_compensation="yes")
     assert ControllerConfig.from_flat({**base.to_flat(), "inputs.command_latency_s": 0.02}).inputs.command_latency_s == 0.02
+
+
+def _reference_joint_motion(history: CommandHistory, stamp: float, now: float) -> np.ndarray:
+    """The sums as computed before `CommandHistory.pending` (every call searched the ring)."""
+    return history._joints[history._since(stamp, now)].sum(axis=0) * history.dt
+
+
+def _reference_base_motion(history: CommandHistory, stamp: float, now: float, yaw: float) -> tuple[np.ndarray, float]:
+    dp = np.zeros(2)
+    theta = yaw
+    for k in history._since(stamp, now):
+        vx, vy, w = history._base[k]
+        c, s = math.cos(theta), math.sin(theta)
+        dp[0] += (c * vx - s * vy) * history.dt
+        dp[1] += (s * vx + c * vy) * history.dt
+        theta += w * history.dt
+    return dp, theta - yaw
+
+
+@pytest.mark.parametrize("latency", [0.0, 0.02])
+def test_the_fast_paths_give_the_searched_sums_bit_for_bit(latency: float) -> None:
+    """`pending` False (a reading at least as new as every command: lockstep) skips the search;
+    the base's loop runs on Python floats. Both equal the previous computation exactly."""
+    rng = np.random.default_rng(7)
+    history = CommandHistory(4, DT, max_age=0.1, command_latency=latency)
+    t = 0.0
+    skipped = searched = 0
+    for n in range(600):
+        if n % 150 == 149:
+            history.clear()  # a rewind
+            t = 0.0
+        t += DT
+        now = t + DT
+        for stamp in (now, t, now - rng.uniform(0.0, 0.12), now + rng.uniform(0.0, 0.01), -math.inf):
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            if history.pending(stamp, now):
+                searched += 1
+            else:
+                skipped += 1
+                assert history._since(stamp, now).size == 0
+            joints = history.joint_motion(stamp, now)
+            assert np.array_equal(joints, _reference_joint_motion(history, stamp, now))
+            dp, dyaw = history.base_motion(stamp, now, yaw)
+            ref_dp, ref_dyaw = _reference_base_motion(history, stamp, now, yaw)
+            assert np.array_equal(dp, ref_dp) and dyaw == ref_dyaw
+        history.append(t, rng.normal(size=4), rng.normal(size=3))
+    assert skipped > 500 and searched > 500
