@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from mof_core.frames import pose_to_vector
+from mof_core.models.unet1d import ConditionalUnet1D
 from mof_core.normalizer import FrameNormalizer
 from mof_core.policy.config import PolicyConfig
 from mof_core.rotation import axis_angle_to_matrix
@@ -95,3 +96,19 @@ def randomize_(module: torch.nn.Module, std: float = 0.05, seed: int = 0) -> tor
         for p in module.parameters():
             p.copy_(torch.randn(p.shape, generator=g) * std)
     return module
+
+
+def perturbed_unet_experts(n: int = 4, seed: int = 0, **kw: object) -> list[ConditionalUnet1D]:
+    """n `ConditionalUnet1D` experts of one small architecture (overridable by ``kw``), every
+    parameter moved away from its init (GroupNorm affine 1/0, zero biases) so every term of the
+    computation matters when two executions of them are compared."""
+    torch.manual_seed(seed)
+    args: dict[str, object] = {"input_dim": 20, "global_cond_dim": 24, "diffusion_step_embed_dim": 16,
+                               "down_dims": (16, 32, 64), "kernel_size": 5, "n_groups": 8}
+    args.update(kw)
+    nets = [ConditionalUnet1D(**args) for _ in range(n)]  # type: ignore[arg-type]
+    with torch.no_grad():
+        for net in nets:
+            for p in net.parameters():
+                p.add_(torch.randn_like(p) * 0.1)
+    return nets

@@ -9,22 +9,9 @@ from torch import nn
 from mof_core.models import skinny_gemm
 from mof_core.models.batched import StackedDiT, StackedUnet1D, _ConvTranspose, _Source, loop_unet
 from mof_core.models.dit import DiTDenoiser
-from mof_core.models.unet1d import ConditionalUnet1D
+from tests.core.policy_helpers import perturbed_unet_experts as experts
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def experts(n: int = 4, seed: int = 0, **kw: object) -> list[ConditionalUnet1D]:
-    torch.manual_seed(seed)
-    args: dict[str, object] = {"input_dim": 20, "global_cond_dim": 24, "diffusion_step_embed_dim": 16,
-                               "down_dims": (16, 32, 64), "kernel_size": 5, "n_groups": 8}
-    args.update(kw)
-    nets = [ConditionalUnet1D(**args) for _ in range(n)]  # type: ignore[arg-type]
-    with torch.no_grad():  # GroupNorm affine and biases away from their (1, 0) init: every term matters
-        for net in nets:
-            for p in net.parameters():
-                p.add_(torch.randn_like(p) * 0.1)
-    return nets
 
 
 @pytest.mark.parametrize(("batch", "kernel_size"), [(1, 5), (3, 3)])
