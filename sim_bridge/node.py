@@ -337,11 +337,12 @@ class SimBridgeNode(Node):
         lin.x, lin.y, lin.z = (float(v) for v in twist[:3])
         ang.x, ang.y, ang.z = (float(v) for v in twist[3:])
         self.pub_odom.publish(odom)
-        for side, ee in rm.EE_FRAMES.items():
-            force, torque = self.env.wrench.compute(self.env.data, side)
+        wrenches = self.env.wrench.compute_both(self.env.data)  # [f, τ] left, then right
+        for k, side in enumerate(("left", "right")):
+            force, torque = wrenches[6 * k : 6 * k + 3], wrenches[6 * k + 3 : 6 * k + 6]
             w = self._msg["Wrench"]()
             w.header.stamp = stamp
-            w.header.frame_id = ee.name
+            w.header.frame_id = rm.EE_FRAMES[side].name
             w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(v) for v in force)
             w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(v) for v in torque)
             self.pub_wrench[side].publish(w)
