@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from mof_core.action_space import ActionLayout
+from mof_core.rigid import rotation_defect
 from mof_core.rotation import (
     Array,
     _cat,
@@ -111,8 +112,7 @@ def check_rigid(T: Array, name: str = "T") -> None:
             det_min = float(torch.linalg.det(R).amin()) if T.numel() else 1.0
     else:
         row_err = float(np.abs(last - eye4).max()) if T.size else 0.0
-        orth_err = float(np.abs(transpose_last(R) @ R - eye_like(T, 3)).max()) if T.size else 0.0
-        det_min = float(np.linalg.det(R).min()) if T.size else 1.0
+        orth_err, det_min = rotation_defect(R) if T.size else (0.0, 1.0)
     if row_err > tol:
         raise ValueError(f"{name} is not homogeneous: last row differs from (0, 0, 0, 1) by {row_err:.3g}")
     if orth_err > tol:

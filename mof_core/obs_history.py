@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mof_core.rigid import all_finite
+
 _NS = 1_000_000_000
 
 
@@ -131,7 +133,7 @@ class ObservationHistory:
         """
         s = self._stream(stream)
         value = np.array(value, copy=True)
-        if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+        if value.dtype.kind == "f" and not all_finite(value):
             raise ObservationError(f"stream {stream!r}: sample at {stamp_ns} ns has non-finite values")
         shape = self._shapes.get(stream)
         if shape is not None and value.shape != shape:

@@ -67,6 +67,7 @@ from mof_core.obs_history import (
     ObservationWindow,
 )
 from mof_core.proprio import REQUIRED_JOINTS, ProprioceptionModel
+from mof_core.rigid import all_finite, is_rotation
 
 #: observation keys computed from /joint_states and /odom.
 LOWDIM_KEYS = ("ee_left", "ee_right", "gripper", "base_pose", "joint_pos")
@@ -82,6 +83,8 @@ TIME_KEY = "time"
 SCRIPTED_MODE = "scripted"
 #: the frame object poses must be given in (the frame of ee_left / ee_right and of the store).
 OBJECT_FRAME = "base"
+#: largest |RᵀR − I| of an object pose's rotation (estimators and motion capture round their output)
+OBJECT_ROTATION_TOLERANCE = 1e-5
 
 
 class CheckpointMismatchError(ValueError):
@@ -208,6 +211,8 @@ class PolicyRunner:
         )
         self.proprio = proprio or ProprioceptionModel()
         self._lock = threading.Lock()
+        #: (joint names of the last joint state, the indices of `REQUIRED_JOINTS` among them)
+        self._joint_lookup: tuple[tuple[str, ...], np.ndarray] = ((), np.zeros(0, dtype=int))
         self._epoch = 0
         #: the epoch the policy's episode state belongs to (only `plan`'s thread reads or sets it)
         self._policy_epoch = 0
@@ -218,11 +223,16 @@ class PolicyRunner:
     # ---------------------------------------------------------------- inputs (executor thread)
     def add_joint_state(self, stamp_ns: int, names: Sequence[str], positions: np.ndarray) -> None:
         """Joint positions by name; only `REQUIRED_JOINTS` are kept (in that order)."""
-        index = {n: i for i, n in enumerate(names)}
-        missing = [n for n in REQUIRED_JOINTS if n not in index]
-        if missing:
-            raise ObservationError(f"joint state lacks joints {missing}")
-        values = np.asarray(positions, dtype=np.float64)[[index[n] for n in REQUIRED_JOINTS]]
+        names = tuple(names)
+        known, picks = self._joint_lookup  # one attribute, read and replaced whole (callback threads)
+        if names != known:  # a publisher keeps its order: the joints are looked up once per order
+            index = {n: i for i, n in enumerate(names)}
+            missing = [n for n in REQUIRED_JOINTS if n not in index]
+            if missing:
+                raise ObservationError(f"joint state lacks joints {missing}")
+            picks = np.array([index[n] for n in REQUIRED_JOINTS])
+            self._joint_lookup = (names, picks)
+        values = np.asarray(positions, dtype=np.float64)[picks]
         with self._lock:
             self.history.add(JOINT_STREAM, stamp_ns, values)
 
@@ -270,9 +280,7 @@ class PolicyRunner:
         if missing:
             raise ObservationError(f"object poses lack {missing} (the policy observes {list(self.objects)}, got {names})")
         picked = poses[[names.index(o) for o in self.objects]]
-        rot = picked[:, :3, :3]
-        if not np.all(np.isfinite(picked)) or np.abs(np.einsum("kji,kjl->kil", rot, rot) - np.eye(3)).max() > 1e-5 \
-                or np.any(np.linalg.det(rot) <= 0):
+        if not all_finite(picked) or not is_rotation(picked[:, :3, :3], OBJECT_ROTATION_TOLERANCE):
             raise ObservationError(f"object poses of {list(self.objects)} are not finite rigid transforms")
         with self._lock:
             self.history.add(OBJECT_STREAM, stamp_ns, picked)

@@ -28,6 +28,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mof_core.rigid import rotation_defect
+
 if TYPE_CHECKING:  # pragma: no cover
     import pinocchio as pin
 
@@ -86,8 +88,8 @@ class EEFrameSpec:
         offset = np.asarray(self.offset, dtype=float)
         if offset.shape != (4, 4):
             raise ValueError(f"EEFrameSpec {self.name}: offset must be 4x4, got {offset.shape}")
-        rot = offset[:3, :3]
-        if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-9) or not np.isclose(np.linalg.det(rot), 1.0):
+        orth, det = rotation_defect(offset[:3, :3])
+        if not (orth <= 1e-9 and abs(det - 1.0) <= 1e-9):
             raise ValueError(f"EEFrameSpec {self.name}: offset rotation is not in SO(3)")
         if not np.allclose(offset[3], [0.0, 0.0, 0.0, 1.0]):
             raise ValueError(f"EEFrameSpec {self.name}: offset last row must be [0, 0, 0, 1]")

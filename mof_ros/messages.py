@@ -36,6 +36,7 @@ from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
 from mof_core import rotation
 from mof_core.analysis.router_plot import LATE_PHASE_STEPS, late_phase_weights
 from mof_core.control.chunk import ActionChunkData
+from mof_core.rigid import rotation_defect
 
 #: tolerance on "sums to 1" for router weights carried as float32.
 WEIGHT_SUM_TOL = 1e-4
@@ -280,8 +281,8 @@ def _check_pose(pose: np.ndarray, what: str) -> np.ndarray:
     pose = np.asarray(pose, dtype=np.float64)
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         raise ValueError(f"{what} must be a finite 4x4 matrix, got shape {pose.shape}")
-    r = pose[:3, :3]
-    if np.abs(r.T @ r - np.eye(3)).max() > 1e-6 or np.linalg.det(r) < 0:
+    orth, det = rotation_defect(pose[:3, :3])
+    if orth > 1e-6 or det < 0:
         raise ValueError(f"{what} rotation block is not a rotation matrix")
     return pose
 

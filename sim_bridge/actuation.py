@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 
 from mof_core import robot_model as rm
+from mof_core.rigid import all_finite
 
 N_VELOCITY = len(rm.ACTUATED_JOINTS) + len(rm.WHEEL_JOINTS)
 
@@ -50,10 +51,10 @@ class JointCommand:
             raise ValueError(f"JointCommand.velocity must have {N_VELOCITY} entries, got shape {v.shape}")
         if g.shape != (2,):
             raise ValueError(f"JointCommand.gripper must have 2 entries (left, right), got shape {g.shape}")
-        if not np.all(np.isfinite(v)):
+        if not all_finite(v):
             bad = [rm.COMMAND_JOINTS[i] for i in np.flatnonzero(~np.isfinite(v))]
             raise ValueError(f"JointCommand.velocity not finite for {bad}")
-        if not np.all(np.isfinite(g)) or np.any(g < 0.0) or np.any(g > 1.0):
+        if not all_finite(g) or g.min() < 0.0 or g.max() > 1.0:
             raise ValueError(f"JointCommand.gripper must be finite and in [0, 1], got {g.tolist()}")
         object.__setattr__(self, "velocity", v)
         object.__setattr__(self, "gripper", g)
@@ -159,25 +160,40 @@ class JointVelocityActuation:
             raise ValueError("model lacks a motor on one finger of each gripper")
         self._neg_v_max = -self.v_max
         self._n_arm = len(self.arm_act)
-        self.command = JointCommand.hold()
         self.q_ref = np.zeros(len(jids))
         self.grip_ref = np.array(self.grip_open)
         self.wheel_ref = np.zeros(len(self.wheel_act))
         self._since_command = 0.0
+        self._set_command(JointCommand.hold())
 
     def reset(self, data: mujoco.MjData, gripper: Sequence[float] = (0.0, 0.0)) -> None:
         """Hold the current pose: q_ref = q, zero velocities, the given gripper commands."""
         self.q_ref = data.qpos[self.arm_qpos].copy()
-        self.command = JointCommand.hold(gripper)
+        self._set_command(JointCommand.hold(gripper))
         self.wheel_ref = np.zeros(len(self.wheel_act))
         # Start the finger targets at the commanded opening (an episode may start holding something).
-        self.grip_ref = np.array([o * (1.0 - g) for o, g in zip(self.grip_open, self.command.gripper)])
-        self._since_command = 0.0
+        self.grip_ref = np.array(self._grip_goal)
         data.ctrl[self.arm_act] = self.q_ref
 
     def set_command(self, command: JointCommand) -> None:
+        self._set_command(command)
+
+    def _set_command(self, command: JointCommand) -> None:
+        """Take ``command`` and what `apply` derives from it alone, once (it runs 500 times a
+        second, a command changes at most 100 times): the clipped velocities, their feed-forward
+        and the fingers' goals, the same float operations as per step (the same bits); and the
+        same for the zero velocities a stale command decays to."""
         self.command = command
         self._since_command = 0.0
+        self._live = self._derive(command.velocity)
+        self._stale = self._derive(np.zeros_like(command.velocity))
+        self._grip_goal = [q_open * (1.0 - g) for q_open, g in zip(self.grip_open, command.gripper.tolist())]
+
+    def _derive(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(v_arm, (kv + d)·v_arm, v_wheels) of a velocity command, clipped to ±v_max."""
+        v = np.minimum(np.maximum(velocity, self._neg_v_max), self.v_max)
+        v_arm = v[: self._n_arm]
+        return v_arm, self.arm_ff * v_arm, v[self._n_arm :]
 
     def gripper_state(self, data: mujoco.MjData) -> np.ndarray:
         """Measured closure (left, right) ∈ [0, 1]: 1 - opening / FINGER_TRAVEL."""
@@ -187,16 +203,12 @@ class JointVelocityActuation:
     def apply(self, data: mujoco.MjData, h: float) -> None:
         """Write ctrl and qfrc_applied for the next physics step of length h."""
         self._since_command += h
-        velocity = self.command.velocity
-        if self._since_command > self.gains.command_timeout:
-            velocity = np.zeros_like(velocity)  # stale command: hold still
-        # This runs every physics step (500 Hz): np.minimum(np.maximum(·)) is np.clip without its
-        # dispatch overhead, MjData's arrays are fetched once, and the grippers' scalar arithmetic
-        # is on Python floats (the same float64 operations as on NumPy scalars, at a fraction of
-        # the cost): ~35 → ~22 µs a step on the 2-core CI machine.
-        v = np.minimum(np.maximum(velocity, self._neg_v_max), self.v_max)
-        n_arm = self._n_arm
-        v_arm = v[:n_arm]
+        # stale command: hold still (zero velocities; the grippers keep their goal)
+        v_arm, arm_ff_v, v_wheel = self._stale if self._since_command > self.gains.command_timeout else self._live
+        # This runs every physics step (500 Hz): what depends on the command alone is derived once
+        # (`_set_command`), np.minimum(np.maximum(·)) is np.clip without its dispatch overhead,
+        # MjData's arrays are fetched once, and the grippers' scalar arithmetic is on Python floats
+        # (the same float64 operations as on NumPy scalars, at a fraction of the cost).
         qpos, qvel, ctrl, qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         q = qpos[self.arm_qpos]
         ref = self.q_ref + h * v_arm
@@ -204,17 +216,16 @@ class JointVelocityActuation:
         self.q_ref = np.minimum(np.maximum(ref, self.arm_ctrl_lo), self.arm_ctrl_hi)
         ctrl[self.arm_act] = self.q_ref
         qfrc[:] = 0.0
-        qfrc[self.arm_dof] = data.qfrc_bias[self.arm_dof] + self.arm_ff * v_arm * (self.q_ref == ref)
+        qfrc[self.arm_dof] = data.qfrc_bias[self.arm_dof] + arm_ff_v * (self.q_ref == ref)
         dv = self.gains.wheel_acceleration * h
-        self.wheel_ref = self.wheel_ref + np.minimum(np.maximum(v[n_arm:] - self.wheel_ref, -dv), dv)
+        self.wheel_ref = self.wheel_ref + np.minimum(np.maximum(v_wheel - self.wheel_ref, -dv), dv)
         ctrl[self.wheel_act] = self.wheel_ref
         step = self.gains.gripper_speed * h
         kp, kd, limit = self.gains.gripper_kp, self.gains.gripper_kd, self.gains.gripper_force
-        gripper = self.command.gripper.tolist()
-        grip_ref = self.grip_ref.tolist()
-        for k, (act, qadr, dof, q_open) in enumerate(zip(self.grip_act, self.grip_qpos, self.grip_dof, self.grip_open)):
-            goal = q_open * (1.0 - gripper[k])
-            r = grip_ref[k] + min(max(goal - grip_ref[k], -step), step)
-            self.grip_ref[k] = r
+        grip_ref = self.grip_ref
+        for k, (act, qadr, dof) in enumerate(zip(self.grip_act, self.grip_qpos, self.grip_dof)):
+            r_k = float(grip_ref[k])
+            r = r_k + min(max(self._grip_goal[k] - r_k, -step), step)
+            grip_ref[k] = r
             force = kp * (r - float(qpos[qadr])) - kd * float(qvel[dof])
             ctrl[act] = min(max(force, -limit), limit)

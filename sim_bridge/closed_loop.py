@@ -274,11 +274,13 @@ class ReplayPolicy:
 class LearnedPolicy:
     """A checkpoint run through `mof_core.policy_runner.PolicyRunner`, fed as policy_node feeds it.
 
-    Every control cycle (`observe`) the runner gets the joint states, the base pose and (when the
+    Each control cycle (`observe`) the runner gets the joint states, the base pose and (when the
     checkpoint observes objects) the object poses in the base frame, stamped with sim time
     (policy_node's /joint_states, /odom and object-pose callbacks), and each camera the policy
     uses every 0.1 s (sim_bridge_node's camera rate); `plan` builds the runner's aligned window at
     the observation's time, runs the policy and returns its chunk, stamped with the window's time.
+    The loop leaves out the cycles the next window cannot reach (`observation_reach`): the
+    policy's inputs are those of feeding every cycle, at a quarter of the cost.
     """
 
     def __init__(self, policy: Any, runner_config: Any = None, camera_period: float = 0.1) -> None:
@@ -301,6 +303,16 @@ class LearnedPolicy:
     @property
     def horizon(self) -> int:
         return self.runner.horizon
+
+    def observation_reach(self) -> float | None:
+        """How far back (s) from a plan's time its observation window can pick samples:
+        (n_obs − 1)·dt_obs + the tolerance (`ObservationHistory.window` takes the sample nearest
+        to each step, within the tolerance). None when every cycle must be fed: a policy with
+        cameras renders on its own 0.1 s schedule, which skipped cycles would shift."""
+        if self.needs_images:
+            return None
+        cfg = self.runner.history.config
+        return (cfg.n_obs_steps - 1) * cfg.dt_obs + cfg.effective_tolerance
 
     def reset(self) -> None:
         self.runner.reset()
@@ -421,6 +433,7 @@ class ClosedLoop:
             seed_policy(int(seed))
         controller = WholeBodyController(config=self.controller_config, model=self.pin_model)
         observe = getattr(policy, "observe", None)
+        reach = getattr(policy, "observation_reach", lambda: None)()
         finished = getattr(policy, "finished", None) if cfg.stop_when_finished else None
         t_start = env.time
         t_end = t_start + self.episode_time
@@ -456,7 +469,15 @@ class ClosedLoop:
             peak_f, peak_t = max(peak_f, f), max(peak_t, tq)
             if over_at is None and (f > guard.force_limit_n or tq > guard.torque_limit_nm):
                 over_at = t - t_start
-            if observe is not None:
+            # The runner is fed the cycles the next plan's window can pick from. A plan comes at
+            # least replan_period after the last one (``due``) and its window reaches back
+            # ``reach``, so a cycle earlier than last_stamp + replan_period − reach can never be
+            # picked: feeding it (~110 µs, 100 times a sim second) would change nothing. The
+            # samples the window picks, hence the policy's inputs, are those of every-cycle
+            # feeding (test: the same episodes bit for bit).
+            if observe is not None and (
+                reach is None or last_stamp is None or t >= last_stamp + cfg.replan_period - reach - self._cycle
+            ):
                 observe(env)
             obs: dict[str, np.ndarray] | None = None
             due = last_stamp is None or t - last_stamp >= cfg.replan_period - 1e-9

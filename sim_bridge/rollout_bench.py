@@ -13,8 +13,8 @@ time, the loop's own Python being what is left (``loop``):
   experts, the frame maps and the fusion; a learned policy only);
 * ``policy_plan``: the rest of the policy's ``plan`` (`PolicyRunner`'s aligned window, the output
   checks; for ``--policy scripted`` the whole scripted plan);
-* ``policy_observe``: feeding the policy's runner every control cycle (joint states, odometry,
-  object poses, as policy_node is fed);
+* ``policy_observe``: feeding the policy's runner (joint states, odometry, object poses, as
+  policy_node is fed), the control cycles the next plan's window can reach;
 * ``physics``: `SimEnv.step`, 10 ms of MuJoCo (5 steps of 2 ms) and the actuation of each step;
 * ``controller``: `WholeBodyController.step`, the 100 Hz cycle (IK QP, chunk interpolation,
   guard);

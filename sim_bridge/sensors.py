@@ -37,7 +37,6 @@ class HandWrench:
         self.model = model
         self.hands = {side: subtree_bodies(model, ee.parent_body) for side, ee in rm.EE_FRAMES.items()}
         self.sites = {side: model.site(ee.name).id for side, ee in rm.EE_FRAMES.items()}
-        self._f6 = np.zeros(6)
         # Per body: whether it belongs to each hand (selects the hand's contacts without a Python
         # loop over every contact of the scene; the robot's wheels and the objects on the table
         # make most of them).
@@ -48,50 +47,58 @@ class HandWrench:
         if data.ncon == 0:
             return np.zeros(3), np.zeros(3)
         geom_body = self.model.geom_bodyid
-        return self._hand_wrench(data, side, geom_body[data.contact.geom1], geom_body[data.contact.geom2])
+        contacts = data.contact
+        return self._hand_wrench(data, side, geom_body[contacts.geom1], geom_body[contacts.geom2], contacts.frame, contacts.pos)
 
     def compute_both(self, data: mujoco.MjData) -> np.ndarray:
-        """[f_left, τ_left, f_right, τ_right] (12,), as `compute` per hand, the contacts' bodies
-        read once (what the closed loop reads every control cycle)."""
+        """[f_left, τ_left, f_right, τ_right] (12,), as `compute` per hand, the contacts read once
+        (what the closed loop reads every control cycle)."""
         out = np.zeros(12)
         if data.ncon == 0:
             return out
         geom_body = self.model.geom_bodyid
-        body1, body2 = geom_body[data.contact.geom1], geom_body[data.contact.geom2]
+        contacts = data.contact
+        body1, body2 = geom_body[contacts.geom1], geom_body[contacts.geom2]
+        frames, positions = contacts.frame, contacts.pos
         for k, side in enumerate(("left", "right")):
-            out[6 * k : 6 * k + 3], out[6 * k + 3 : 6 * k + 6] = self._hand_wrench(data, side, body1, body2)
+            out[6 * k : 6 * k + 3], out[6 * k + 3 : 6 * k + 6] = self._hand_wrench(data, side, body1, body2, frames, positions)
         return out
 
-    def _hand_wrench(self, data: mujoco.MjData, side: str, body1: np.ndarray, body2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The wrench on one hand from the contacts whose geoms belong to bodies body1/body2."""
+    def _hand_wrench(
+        self, data: mujoco.MjData, side: str, body1: np.ndarray, body2: np.ndarray, frames: np.ndarray, positions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The wrench on one hand from the contacts whose geoms belong to bodies body1/body2, with
+        the contacts' frames (ncon, 9) and positions (ncon, 3) (read as whole arrays: a
+        ``data.contact[i]`` struct view costs more than the arithmetic on it)."""
         site = self.sites[side]
         p_ee = data.site_xpos[site]
         rot = data.site_xmat[site].reshape(3, 3)
-        force = np.zeros(3)
-        torque = np.zeros(3)
         in_hand = self._in_hand[side]
         first = in_hand[body1]
-        second = in_hand[body2]
-        for k in np.flatnonzero(first != second):  # contacts between the hand and anything else
-            i = int(k)
-            in1 = bool(first[i])
-            contact = data.contact[i]
-            mujoco.mj_contactForce(self.model, data, i, self._f6)
-            frame = contact.frame.reshape(3, 3)
-            # The contact force acts on geom2 along +frame (normal from geom1 to geom2).
-            f_world = frame.T @ self._f6[:3]
-            t_world = frame.T @ self._f6[3:]
-            if in1:
-                f_world, t_world = -f_world, -t_world
-            force += f_world
-            torque += _cross3(contact.pos - p_ee, f_world) + t_world
+        hand = np.flatnonzero(first != in_hand[body2])  # contacts between the hand and anything else
+        if len(hand) == 0:
+            return rot.T @ np.zeros(3), rot.T @ np.zeros(3)
+        f6 = np.empty((len(hand), 6))
+        for row, i in enumerate(hand.tolist()):
+            mujoco.mj_contactForce(self.model, data, i, f6[row])
+        # The contact force acts on geom2 along +frame (normal from geom1 to geom2): world force
+        # and torque Fᵀf per contact (one stacked product), negated where the hand is geom1.
+        frame_t = frames[hand].reshape(-1, 3, 3).transpose(0, 2, 1)
+        sign = np.where(first[hand], -1.0, 1.0)[:, None]
+        f_world = (frame_t @ f6[:, :3, None])[..., 0] * sign
+        t_world = (frame_t @ f6[:, 3:, None])[..., 0] * sign
+        force = f_world.sum(axis=0)
+        torque = (_cross3_rows(positions[hand] - p_ee, f_world) + t_world).sum(axis=0)
         return rot.T @ force, rot.T @ torque
 
 
-def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a × b for two 3-vectors: np.cross's products and differences in its order (the same
-    bits), without its axis handling, which cost ~30 µs a call: this runs for every hand contact
-    twice per control cycle (with np.cross: ~7 % of a closed-loop episode's CPU time)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+def _cross3_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b row by row for (K, 3) arrays: np.cross's products and differences in its order
+    (the same bits), without its axis handling, which cost ~30 µs a call: this runs twice per
+    control cycle (with np.cross per contact: ~7 % of a closed-loop episode's CPU time)."""
+    # columns (1, 2, 0) and (2, 0, 1): row k is (a1·b2 − a2·b1, a2·b0 − a0·b2, a0·b1 − a1·b0)
+    return a[:, _NEXT] * b[:, _AFTER] - a[:, _AFTER] * b[:, _NEXT]
+
+
+_NEXT = np.array([1, 2, 0])
+_AFTER = np.array([2, 0, 1])

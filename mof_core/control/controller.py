@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import collections
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Final, Literal
@@ -67,6 +68,7 @@ from mof_core.control.lowpass import PoseLowPass, VectorLowPass
 from mof_core.control.odom_history import OdomHistory
 from mof_core.control.rewind import RewindLeftovers
 from mof_core.control.scheduler import VALUES, TargetQueue
+from mof_core.rigid import all_finite, rotation_defect
 
 #: what the controller is doing this cycle (`ControlOutput.mode`, /wbc/status mode)
 ControllerMode = Literal["idle", "tracking", "holding", "latched"]
@@ -259,7 +261,7 @@ class WholeBodyController:
             self._joint_fault = "joint state stamp is not finite"
             return
         values = pos[self._name_index]
-        if not np.all(np.isfinite(values)):
+        if not all_finite(values):
             bad = [REQUIRED_JOINTS[i] for i in np.flatnonzero(~np.isfinite(values))]
             self._joint_fault = f"joint states not finite for {bad}"
             return
@@ -285,11 +287,12 @@ class WholeBodyController:
         if pose.shape != (4, 4) or not math.isfinite(stamp):
             self._odom_fault = "odometry has the wrong shape or a non-finite stamp"
             return
-        if not np.all(np.isfinite(pose)):
+        if not all_finite(pose):
             self._odom_fault = "odometry is not finite"
             return
         R = pose[:3, :3]
-        if float(np.abs(R.T @ R - np.eye(3)).max()) > 1e-6 or np.linalg.det(R) < 0.0:
+        orth, det = rotation_defect(R)
+        if orth > 1e-6 or det < 0.0:
             self._odom_fault = "odometry rotation is not a rotation matrix"
             return
         if stamp <= self._odom_stamp:
@@ -323,8 +326,11 @@ class WholeBodyController:
         inputs = self.config.inputs
         previous = self.odom.latest_pose()
         dt = min(stamp - self._odom_stamp, inputs.odom_timeout_s)
-        dp = float(np.linalg.norm(pose[:3, 3] - previous[:3, 3]))
-        cos = 0.5 * (float(np.sum(previous[:3, :3] * pose[:3, :3])) - 1.0)
+        # on Python floats: NumPy's dispatch would cost more than these 12 products (every reading)
+        a, b = previous.tolist(), pose.tolist()
+        dp = math.sqrt((b[0][3] - a[0][3]) ** 2 + (b[1][3] - a[1][3]) ** 2 + (b[2][3] - a[2][3]) ** 2)
+        trace = sum(map(operator.mul, a[0][:3] + a[1][:3] + a[2][:3], b[0][:3] + b[1][:3] + b[2][:3]))  # tr(R₀ᵀR)
+        cos = 0.5 * (trace - 1.0)
         angle = math.acos(max(-1.0, min(1.0, cos)))
         bound_p = inputs.odom_max_speed_m_s * dt + inputs.odom_jump_margin_m
         bound_r = inputs.odom_max_yaw_rate_rad_s * dt + inputs.odom_jump_margin_rad
@@ -368,7 +374,7 @@ class WholeBodyController:
         if f.shape != (3,) or t.shape != (3,) or not math.isfinite(stamp):
             self._wrench_fault[k] = f"{side} wrench has the wrong shape or a non-finite stamp"
             return
-        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(t))):
+        if not (all_finite(f) and all_finite(t)):
             self._wrench_fault[k] = f"{side} wrench is not finite"
             return
         self._wrench[k, :3] = f

@@ -48,6 +48,8 @@ from typing import Any, TypeAlias, cast
 import numpy as np
 import zarr
 
+from mof_core.rigid import rotation_defect
+
 #: a zarr array of any metadata version (zarr 3's Array is generic in it)
 ZarrArray: TypeAlias = "zarr.Array[Any]"
 
@@ -111,11 +113,10 @@ def _check_se3(name: str, poses: np.ndarray) -> None:
     bottom = poses[:, 3, :]
     if not np.allclose(bottom, np.array([0.0, 0.0, 0.0, 1.0]), atol=_SE3_TOL):
         raise ValueError(f"episode key {name!r}: last row of a pose is not [0, 0, 0, 1]")
-    rot = poses[:, :3, :3].astype(np.float64)
-    ortho = np.abs(np.einsum("tji,tjk->tik", rot, rot) - np.eye(3)).max()
+    ortho, det_min = rotation_defect(poses[:, :3, :3])
     if ortho > _SE3_TOL:
         raise ValueError(f"episode key {name!r}: rotation part is not orthonormal (max |R^T R - I| = {ortho:.3g})")
-    if np.any(np.linalg.det(rot) < 0.0):
+    if det_min < 0.0:
         raise ValueError(f"episode key {name!r}: rotation part has determinant -1 (a reflection)")
 
 

@@ -3,6 +3,7 @@ hold, grippers and the differential-drive base, on the real MuJoCo model."""
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -110,3 +111,50 @@ def test_base_drives_and_turns_with_wheel_velocities(make_env) -> None:
     # Counter-clockwise, close to the command (turning on soft contacts loses ~15 %, docs/sim.md).
     assert env.base_twist()[5] == pytest.approx(0.5, rel=0.25)
     assert 0.4 < yaw1 - yaw0 < 1.25
+
+
+def _reference_step(act, data, command: JointCommand, stale: bool, h: float) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
+    """One step of the module doc's law, written out from the command alone (no derived state):
+    (ctrl, qfrc_applied) expected after `apply`, from the actuation's state before it."""
+    g = act.gains
+    v = np.zeros(N_VELOCITY) if stale else np.clip(command.velocity, -act.v_max, act.v_max)
+    n_arm = len(act.arm_act)
+    q = data.qpos[act.arm_qpos]
+    unclipped = np.clip(act.q_ref + h * v[:n_arm], q - g.max_lead, q + g.max_lead)
+    q_ref = np.clip(unclipped, act.arm_ctrl_lo, act.arm_ctrl_hi)
+    ctrl = data.ctrl.copy()
+    ctrl[act.arm_act] = q_ref
+    qfrc = np.zeros_like(data.qfrc_applied)
+    qfrc[act.arm_dof] = data.qfrc_bias[act.arm_dof] + act.arm_ff * v[:n_arm] * (q_ref == unclipped)
+    ctrl[act.wheel_act] = act.wheel_ref + np.clip(v[n_arm:] - act.wheel_ref, -g.wheel_acceleration * h, g.wheel_acceleration * h)
+    for k, (a, qadr, dof, q_open) in enumerate(zip(act.grip_act, act.grip_qpos, act.grip_dof, act.grip_open)):
+        goal = q_open * (1.0 - command.gripper[k])
+        r = act.grip_ref[k] + np.clip(goal - act.grip_ref[k], -g.gripper_speed * h, g.gripper_speed * h)
+        ctrl[a] = np.clip(g.gripper_kp * (r - data.qpos[qadr]) - g.gripper_kd * data.qvel[dof], -g.gripper_force, g.gripper_force)
+    return ctrl, qfrc
+
+
+def test_each_step_follows_the_law_from_the_command_alone(make_env) -> None:
+    """`apply` derives what depends on the command once per command: every step must still be
+    the module doc's law (fresh and stale commands, clipped velocities, moving grippers), and a
+    command's arrays changed after it was given change nothing (a command is a message)."""
+    env = make_env("lift_tray")
+    env.reset(3)
+    act, data, h = env.actuation, env.data, env.timestep
+    rng = np.random.default_rng(4)
+    for trial in range(6):
+        velocity = rng.uniform(-6.0, 6.0, N_VELOCITY)  # beyond some joints' limits too
+        command = JointCommand(velocity, rng.uniform(0.0, 1.0, 2))
+        given = JointCommand(command.velocity.copy(), command.gripper.copy())
+        env.set_command(given)
+        given.velocity[:] = 0.0  # the caller reuses its buffer: the actuation keeps what it was given
+        given.gripper[:] = 0.0
+        n_steps = 200 if trial % 2 else 5  # odd trials run past the command timeout (stale after 0.25 s)
+        for step in range(n_steps):
+            stale = act._since_command + h > act.gains.command_timeout
+            ctrl, qfrc = _reference_step(act, data, command, stale, h)
+            act.apply(data, h)
+            np.testing.assert_allclose(data.ctrl, ctrl, rtol=0, atol=1e-12, err_msg=f"trial {trial} step {step}")
+            np.testing.assert_allclose(data.qfrc_applied, qfrc, rtol=0, atol=1e-9, err_msg=f"trial {trial} step {step}")
+            mujoco.mj_step(env.model, data)
+        assert stale == bool(trial % 2)

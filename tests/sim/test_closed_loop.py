@@ -187,6 +187,9 @@ class Recorded:
     def observe(self, env) -> None:  # type: ignore[no-untyped-def]
         self.inner.observe(env)
 
+    def observation_reach(self) -> float | None:
+        return self.inner.observation_reach()
+
     def plan(self, obs):  # type: ignore[no-untyped-def]
         actions, info = self.inner.plan(obs)
         self.chunks.append(np.array(actions))
@@ -212,6 +215,41 @@ def test_a_learned_episode_is_a_function_of_its_seed(make_env) -> None:
     assert first.shape[0] == 2  # planned at 0 and 1.6 s
     np.testing.assert_array_equal(first, again)
     assert np.abs(first - other).max() > 1e-3
+
+
+def test_feeding_only_the_cycles_a_window_can_reach_changes_nothing(make_env) -> None:
+    """The loop skips feeding the runner the cycles the next plan's window cannot pick from
+    (`LearnedPolicy.observation_reach`): the chunks and the whole episode must be those of feeding
+    every cycle, as policy_node is fed, while most cycles are skipped."""
+    torch.set_num_threads(1)
+    env = make_env("lift_tray")
+    policy = Recorded(LearnedPolicy(_tiny_policy()))
+    inner = policy.inner
+    fed: list[float] = []
+    observe = inner.observe
+
+    def counted(env_):  # type: ignore[no-untyped-def]
+        fed.append(env_.time)
+        observe(env_)
+
+    inner.observe = counted  # type: ignore[method-assign]
+    config = ClosedLoopConfig(fixed_latency_s=0.25, episode_time=3.4)
+    loop = ClosedLoop("lift_tray", policy, config, env=env)
+    reach = inner.observation_reach()
+    assert reach is not None and reach == pytest.approx(0.3)  # (2 − 1)·0.2 s + the 0.1 s tolerance
+    results = {}
+    for mode in ("reach", "every cycle"):
+        if mode == "every cycle":
+            inner.observation_reach = lambda: None  # type: ignore[method-assign]
+        fed.clear()
+        result = loop.run_episode(SEED)
+        results[mode] = (np.stack(policy.chunks), env.data.qpos.copy(), len(fed), result.to_dict())
+    (chunks_r, qpos_r, n_r, res_r), (chunks_e, qpos_e, n_e, res_e) = results["reach"], results["every cycle"]
+    assert chunks_r.shape[0] == 3  # planned at 0, 1.6 and 3.2 s
+    np.testing.assert_array_equal(chunks_r, chunks_e)
+    np.testing.assert_array_equal(qpos_r, qpos_e)
+    assert res_r["router_weights_per_chunk"] == res_e["router_weights_per_chunk"]
+    assert n_e == 340 and n_r < 0.45 * n_e  # fed: everything up to the first plan, then ~0.31 s per 1.6 s
 
 
 @pytest.mark.parametrize("bad", [{"replan_period": 0.0}, {"action_dt": -0.2}, {"episode_time": float("nan")},
