@@ -51,6 +51,9 @@ class CommandHistory:
         self._next = 0
         #: Time of the newest command kept (-inf: none): `pending` answers from it alone.
         self._newest = -math.inf
+        #: Every command appended at or after the one before it (since the last `clear`): the ring,
+        #: read from the newest entry backwards, is then in time order and `_since` walks it.
+        self._ordered = True
 
     def clear(self) -> None:
         """Forget every command (the clock jumped back)."""
@@ -58,6 +61,7 @@ class CommandHistory:
         self._joints[:] = 0.0
         self._base[:] = 0.0
         self._newest = -math.inf
+        self._ordered = True
 
     def append(self, t: float, joint_velocity: np.ndarray, base_velocity: np.ndarray) -> None:
         """The command computed at cycle time ``t`` (held for one period Δt)."""
@@ -68,6 +72,8 @@ class CommandHistory:
         self._next = (i + 1) % len(self._times)
         if t > self._newest:
             self._newest = t
+        elif t < self._newest:
+            self._ordered = False
 
     def pending(self, stamp: float, now: float) -> bool:
         """False when no command lies in [stamp − τ_c, now), answered without a search: a reading
@@ -78,7 +84,23 @@ class CommandHistory:
     def _since(self, stamp: float, now: float) -> np.ndarray:
         """Indices of the commands sent in [stamp − τ_c, now), oldest first."""
         t = self._times
-        idx = np.flatnonzero((t >= stamp - self.command_latency - 1e-9) & (t < now - 1e-9))
+        lo, hi = stamp - self.command_latency - 1e-9, now - 1e-9
+        if self._ordered:
+            # Newest first until the first one older than the window (the ones before it are older
+            # still; unused slots are -inf): a few entries instead of a scan and a sort of them all.
+            n = len(t)
+            i = self._next - 1 if self._next else n - 1
+            picked: list[int] = []
+            for _ in range(n):
+                ti = float(t[i])
+                if ti < lo:
+                    break
+                if ti < hi:
+                    picked.append(i)
+                i = i - 1 if i else n - 1
+            picked.reverse()
+            return np.array(picked, dtype=np.intp)
+        idx = np.flatnonzero((t >= lo) & (t < hi))
         return idx[np.argsort(t[idx])]
 
     def joint_motion(self, stamp: float, now: float) -> np.ndarray:

@@ -189,3 +189,35 @@ def test_the_fast_paths_give_the_searched_sums_bit_for_bit(latency: float) -> No
             assert np.array_equal(dp, ref_dp) and dyaw == ref_dyaw
         history.append(t, rng.normal(size=4), rng.normal(size=3))
     assert skipped > 500 and searched > 500
+
+
+def _searched_window(history: CommandHistory, stamp: float, now: float) -> np.ndarray:
+    """The commands in [stamp − τ_c, now), oldest first, by a scan of the whole ring and a sort."""
+    t = history._times
+    idx = np.flatnonzero((t >= stamp - history.command_latency - 1e-9) & (t < now - 1e-9))
+    return idx[np.argsort(t[idx], kind="stable")]
+
+
+@pytest.mark.parametrize("latency", [0.0, 0.03])
+def test_the_walk_from_the_newest_command_finds_the_searched_window(latency: float) -> None:
+    """`_since` walks the ring back from the newest command while the commands are in time
+    order; it must return the window a scan of the whole ring and a sort return, through ring
+    wrap-arounds, rewinds (`clear`), and commands appended out of order (then it scans)."""
+    rng = np.random.default_rng(11)
+    history = CommandHistory(3, DT, max_age=0.05, command_latency=latency)
+    t = 0.0
+    walked = scanned = 0
+    for n in range(900):
+        if n % 200 == 199:
+            history.clear()
+            t = 0.0
+        t += DT
+        if n % 300 == 150:  # a late command, older than the newest: the ring is out of order
+            history.append(t - 5.5 * DT, rng.normal(size=3), rng.normal(size=3))
+        history.append(t, rng.normal(size=3), rng.normal(size=3))
+        for stamp in (t, t - rng.uniform(0.0, 0.1), t + DT, t - 1.0):
+            now = t + rng.choice([0.0, DT, 3 * DT])
+            walked += history._ordered
+            scanned += not history._ordered
+            np.testing.assert_array_equal(history._since(stamp, now), _searched_window(history, stamp, now))
+    assert walked > 1000 and scanned > 100
