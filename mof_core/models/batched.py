@@ -202,6 +202,10 @@ class _Conv:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """x (E, B, T, C) → (E, B, T', O)."""
         e, b, t, c = x.shape
+        if self.weight.dtype == torch.bfloat16:
+            # the product rounds its input to bf16 anyway: round x before the patches are copied out,
+            # not the κ-times larger patch matrix after (the same bf16 values, half the bytes copied)
+            x = x.to(torch.bfloat16)
         if self.kernel == 1 and self.stride == 1:
             cols = x.reshape(e, b * t, c)
             t_out = t
