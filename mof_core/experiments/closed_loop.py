@@ -448,6 +448,20 @@ def oracle_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, Any]:
             "delta_to_oracle": deltas}
 
 
+def ablation_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """For every ablation ``BASE+modifier`` whose ``BASE`` ran too (``mof_moe+ortho_proj`` →
+    ``mof_moe``; the part before the last ``+``): Δ = p̄_ablation − p̄_BASE ± √(SE² + SE²), the
+    drop the paper's Table 3 reports (fractions: 0.05 = 5 points)."""
+    deltas = {}
+    for name, v in variants.items():
+        base, plus, _ = name.rpartition("+")
+        if plus and base in variants:
+            b = variants[base]
+            deltas[name] = {"base": base, "delta": v["success_rate"] - b["success_rate"],
+                            "delta_sem": math.hypot(v["success_rate_sem"], b["success_rate_sem"])}
+    return deltas
+
+
 def merge(out: str | Path) -> dict[str, Any]:
     """Combine every finished cell of ``OUT`` (its settings from ``settings.json``): per variant
     the mean success over its seeds ± SE, the oracle comparison, the cells not finished yet;
@@ -476,6 +490,9 @@ def merge(out: str | Path) -> dict[str, Any]:
     comparison = oracle_comparison(variants)
     for name, d in comparison["delta_to_oracle"].items():
         variants[name]["delta_to_oracle"], variants[name]["delta_to_oracle_sem"] = d["delta"], d["delta_sem"]
+    for name, d in ablation_comparison(variants).items():
+        variants[name]["ablation_of"] = d["base"]
+        variants[name]["delta_to_base"], variants[name]["delta_to_base_sem"] = d["delta"], d["delta_sem"]
     results = {"settings": settings.to_dict(), "eval_seeds": [settings.eval_seeds()[0], settings.eval_seeds()[-1]],
                "variants": variants, "oracle_frame": comparison["oracle"], "worst_frame": comparison["worst"],
                "worst_minus_oracle": comparison["worst_minus_oracle"], "missing_cells": missing, "cells": cells}
@@ -534,8 +551,9 @@ def format_table(results: dict[str, Any]) -> str:
              f"the last {s['last_k']} checkpoints × {s['episodes']} held-out episodes ({s['steps']} steps, "
              f"preset {s['preset']}). Δ oracle: difference to the oracle frame "
              f"({oracle or 'none: no dp_<frame> variant ran'}, the best single-frame DP chosen after the fact), "
-             "points ± standard error.", "",
-             "| variant | success (%) | Δ oracle (points) | seeds | per seed (%) |", "| --- | --- | --- | --- | --- |"]
+             "points ± standard error. Δ ablated: an ablation (BASE+modifier) against BASE, points ± standard error.", "",
+             "| variant | success (%) | Δ oracle (points) | Δ ablated (points) | seeds | per seed (%) |",
+             "| --- | --- | --- | --- | --- | --- |"]
     binomial = _single_seed_binomial_se(results)
     for name, v in results["variants"].items():
         success = format_mean_sem(100 * v["success_rate"], 100 * v["success_rate_sem"], 1)
@@ -552,8 +570,11 @@ def format_table(results: dict[str, Any]) -> str:
             delta = f"{_points(v['delta_to_oracle'], signed=True)} ± {_points(v['delta_to_oracle_sem'])}"
         else:
             delta = "–"
+        ablated = "–"
+        if "delta_to_base" in v:
+            ablated = f"{_points(v['delta_to_base'], signed=True)} ± {_points(v['delta_to_base_sem'])} vs {v['ablation_of']}"
         per_seed = ", ".join(f"{_points(r)} (seed {k})" for k, r in v["per_seed"].items())
-        lines.append(f"| {name} | {success} | {delta} | {len(v['seeds'])} | {per_seed} |")
+        lines.append(f"| {name} | {success} | {delta} | {ablated} | {len(v['seeds'])} | {per_seed} |")
     if worst is not None and worst != oracle:
         lines.append("")
         lines.append(f"Worst frame: {worst} ({_points(results['worst_minus_oracle'], signed=True)} points "

@@ -23,6 +23,7 @@ from mof_core.experiments.closed_loop import (
     MAIN_JOB_OVERRIDES,
     SETTINGS_FILE,
     ExperimentSettings,
+    ablation_comparison,
     cell_dir,
     format_table,
     merge,
@@ -148,6 +149,21 @@ def test_oracle_is_the_best_single_frame_dp_and_deltas_carry_both_errors() -> No
     assert none["oracle"] is None and none["delta_to_oracle"] == {}
 
 
+def test_an_ablation_is_compared_with_the_variant_it_ablates() -> None:
+    """``BASE+modifier`` against ``BASE`` (the part before the last ``+``), as the paper's Table 3
+    reports its ablations; none where the base did not run."""
+    variants = {k: {"success_rate": m, "success_rate_sem": e} for k, (m, e) in {
+        "mof_moe": (0.85, 0.05), "mof_moe+ortho_proj": (0.30, 0.10), "mof_moe+ortho_proj+no_aux": (0.20, 0.0),
+        "mof_ensemble+ortho_proj": (0.0, 0.0), "dp_left": (0.6, 0.1)}.items()}
+    res = ablation_comparison(variants)
+    assert set(res) == {"mof_moe+ortho_proj", "mof_moe+ortho_proj+no_aux"}  # mof_ensemble did not run
+    ortho = res["mof_moe+ortho_proj"]
+    assert ortho["base"] == "mof_moe" and math.isclose(ortho["delta"], -0.55)
+    assert math.isclose(ortho["delta_sem"], math.hypot(0.05, 0.10))
+    nested = res["mof_moe+ortho_proj+no_aux"]
+    assert nested["base"] == "mof_moe+ortho_proj" and math.isclose(nested["delta"], -0.10)
+
+
 def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
     settings = ExperimentSettings(task="lift_tray", variants=("dp_base", "dp_left", "mof_moe"), seeds=(0, 1, 2),
                                   preset="tiny")
@@ -192,7 +208,7 @@ def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
     assert math.isclose(moe["delta_to_oracle_sem"], math.hypot(0.1, 0.1 / math.sqrt(3)))
     assert results["oracle_frame"] == "dp_left" and results["missing_cells"] == ["mof_moe:2"]
     table = format_table(results)
-    assert "| dp_left | 70.0 ± 5.8 | oracle | 3 |" in table and "| mof_moe | 80.0 ± 10.0 | +10.0 ± 11.5 | 2 |" in table
+    assert "| dp_left | 70.0 ± 5.8 | oracle | – | 3 |" in table and "| mof_moe | 80.0 ± 10.0 | +10.0 ± 11.5 | – | 2 |" in table
     assert "Worst frame: dp_base (-40.0 points" in table and "mof_moe:2" in table
     assert f"modulation amplitude {router['amplitude']:.4f}" in table
     assert (tmp_path / "results.md").read_text().strip() == table and os.path.getsize(tmp_path / "results.png") > 1000
