@@ -4,8 +4,8 @@ A 3×3 matrix R is a rotation when it is orthonormal and proper,
 
     ε_orth(R) = max_ij |(RᵀR − I)_ij| = 0        and        det R = +1,
 
-and a 4×4 matrix T is a rigid transform when its block R is one and its last row is (0, 0, 0, 1).
-`rotation_defect` returns (ε_orth, det R) and callers compare them with their own tolerance
+and a 4×4 matrix T is a rigid transform when its block R is one and its last row is (0, 0, 0, 1)
+(checked by the callers, with their own messages). `rotation_defect` returns (ε_orth, det R) and callers compare them with their own tolerance
 (1e-6 for odometry, 1e-5 for estimated object poses, a dtype tolerance in `mof_core.frames`):
 a tolerance is a property of the input's source, the measure is not.
 
@@ -78,14 +78,3 @@ def is_rotation(R: np.ndarray, tolerance: float) -> bool:
     orth, det = rotation_defect(R)
     return orth <= tolerance and det > 0.0
 
-
-def is_rigid_transform(T: np.ndarray, tolerance: float) -> bool:
-    """Every matrix of T (4×4 or a stack (..., 4, 4)) finite, its rotation block a rotation within
-    ``tolerance`` and its last row (0, 0, 0, 1) within it."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.ndim < 2 or T.shape[-2:] != (4, 4) or not all_finite(T):
-        return False
-    last = T[..., 3, :]
-    if float(np.abs(last - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)) > tolerance:
-        return False
-    return is_rotation(T[..., :3, :3], tolerance)

@@ -164,6 +164,8 @@ class JointVelocityActuation:
         self.grip_ref = np.array(self.grip_open)
         self.wheel_ref = np.zeros(len(self.wheel_act))
         self._since_command = 0.0
+        # what a stale command decays to (zero velocities): the same for every command
+        self._stale = self._derive(np.zeros(N_VELOCITY))
         self._set_command(JointCommand.hold())
 
     def reset(self, data: mujoco.MjData, gripper: Sequence[float] = (0.0, 0.0)) -> None:
@@ -181,12 +183,10 @@ class JointVelocityActuation:
     def _set_command(self, command: JointCommand) -> None:
         """Take ``command`` and what `apply` derives from it alone, once (it runs 500 times a
         second, a command changes at most 100 times): the clipped velocities, their feed-forward
-        and the fingers' goals, the same float operations as per step (the same bits); and the
-        same for the zero velocities a stale command decays to."""
+        and the fingers' goals, the same float operations as per step (the same bits)."""
         self.command = command
         self._since_command = 0.0
         self._live = self._derive(command.velocity)
-        self._stale = self._derive(np.zeros_like(command.velocity))
         self._grip_goal = [q_open * (1.0 - g) for q_open, g in zip(self.grip_open, command.gripper.tolist())]
 
     def _derive(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -30,7 +30,7 @@ from sim_bridge.actuation import ActuationGains, JointCommand, JointVelocityActu
 from sim_bridge.model import SimModelConfig, compile_spec, load_robot_spec
 from sim_bridge.sensors import HandWrench
 from sim_bridge.tasks import make_task
-from sim_bridge.tasks.base import Task, body_pose, invert_pose, pose, set_finger_opening, site_pose_world
+from sim_bridge.tasks.base import Task, body_pose, invert_pose, set_finger_opening, site_pose_world
 
 __all__ = ["SimEnv", "invert_pose", "make_task"]
 
@@ -62,7 +62,6 @@ class SimEnv:
 
             self._renderer = CameraRenderer(self.model, self.config.cameras, self.config.image_size)
         self._base_id = self.model.body("base").id
-        self._object_bodies = tuple((name, self.model.body(name).id) for name in self.task.objects)
         self._joint_qpos = np.array([self.model.joint(j).qposadr[0] for j in rm.ACTUATED_JOINTS])
         self._all_joints = rm.ACTUATED_JOINTS + rm.WHEEL_JOINTS + rm.GRIPPER_JOINTS
         self._all_qpos = np.array([self.model.joint(j).qposadr[0] for j in self._all_joints])
@@ -146,9 +145,7 @@ class SimEnv:
     def object_poses_base(self) -> dict[str, np.ndarray]:
         """Every object's pose in the current base frame."""
         base_inv = invert_pose(self.base_pose())
-        xmat, xpos = self.data.xmat, self.data.xpos
-        # the bodies' ids found once (a name lookup costs more than the pose): this runs every control cycle
-        return {name: base_inv @ pose(xmat[b].reshape(3, 3), xpos[b]) for name, b in self._object_bodies}
+        return {name: base_inv @ world for name, world in self.task.object_poses(self.model, self.data).items()}
 
     def base_twist(self) -> np.ndarray:
         """[v; ω] of the base in the base frame (MuJoCo's free-joint velocity is world-linear)."""

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mof_core.rigid import PYTHON_BATCH_LIMIT, all_finite, is_rigid_transform, is_rotation, rotation_defect
+from mof_core.rigid import PYTHON_BATCH_LIMIT, all_finite, is_rotation, rotation_defect
 
 
 def _numpy_defect(R: np.ndarray) -> tuple[float, float]:
@@ -57,22 +57,6 @@ def test_what_is_not_a_rotation_is_refused() -> None:
         stack = np.stack([R, broken, R])  # NaN anywhere in a small stack is not skipped by max/min
         assert not is_rotation(stack, 1e-6)
         assert np.isnan(rotation_defect(np.stack([R, R]) * np.array([1.0, np.nan])[:, None, None])[0])
-
-
-def test_rigid_transforms() -> None:
-    rng = np.random.default_rng(2)
-    T = np.tile(np.eye(4), (4, 1, 1))
-    T[:, :3, :3] = Rotation.random(4, random_state=3).as_matrix()
-    T[:, :3, 3] = rng.normal(size=(4, 3))
-    assert is_rigid_transform(T, 1e-9) and is_rigid_transform(T[0], 1e-9)
-    bad_row = T.copy()
-    bad_row[2, 3, 0] = 1e-3
-    assert not is_rigid_transform(bad_row, 1e-6)
-    bad_shape = T[:, :3, :]
-    assert not is_rigid_transform(bad_shape, 1e-6)
-    non_finite = T.copy()
-    non_finite[1, 0, 3] = np.nan
-    assert not is_rigid_transform(non_finite, 1e-6)
 
 
 def test_wrong_shapes_and_empty_stacks() -> None:
