@@ -442,7 +442,7 @@ PRESETS = {"tiny": _tiny, "small": _small, "paper": _paper, "real": _real}
 #: named variants: the baselines and ablations of the paper, applied to any preset.
 VARIANTS = (
     "mof_moe", "mof_ensemble", "dp_base", "dp_base_rel", "dp_left", "dp_right", "dp_rel_traj",
-    "moe_dp", "same_frame_ensemble", "no_aux", "ortho_proj",
+    "moe_dp", "same_frame_ensemble", "no_aux", "aux_mean", "ortho_proj",
     "canonical_left", "canonical_right", "canonical_rel_traj",
     "without_base_rel", "without_left", "without_right", "without_rel_traj",
 )
@@ -455,7 +455,8 @@ def with_variant(config: PolicyConfig, variant: str) -> PolicyConfig:
     frame (the canonical one). same_frame_ensemble: as many denoisers as `config` has experts, all
     in the canonical frame, uniform weights. canonical_<frame>, without_<frame>, no_aux,
     ortho_proj: the ablations of Table 3 (App. E); ortho_proj is the authors' version
-    (``ortho_projection="gram_schmidt"``, module docstring).
+    (``ortho_projection="gram_schmidt"``, module docstring). aux_mean: the auxiliary loss as the
+    authors' code reduces it, (1/E) Σ_m instead of the paper's Σ_m (``aux_reduction="mean"``).
     """
     name = f"{config.name}+{variant}"
     if variant == "mof_moe":
@@ -473,6 +474,8 @@ def with_variant(config: PolicyConfig, variant: str) -> PolicyConfig:
         return config.replace(name=name, method="mof", experts=(c,) * len(config.experts), weighting="uniform")
     if variant == "no_aux":
         return config.replace(name=name, lambda_aux=0.0)
+    if variant == "aux_mean":
+        return config.replace(name=name, aux_reduction="mean")
     if variant == "ortho_proj":
         return config.replace(name=name, ortho_projection="gram_schmidt")
     if variant.startswith("canonical_"):

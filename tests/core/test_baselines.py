@@ -129,6 +129,8 @@ def test_ablation_switches_change_what_they_name() -> None:
     assert with_variant(base, "without_left").experts == ("base_rel", "right", "rel_traj")
     assert with_variant(base, "canonical_rel_traj").canonical == "rel_traj"
     assert with_variant(base, "no_aux").lambda_aux == 0.0 and base.lambda_aux == 1.0
+    aux_mean = with_variant(base, "aux_mean")
+    assert aux_mean.aux_reduction == "mean" and base.aux_reduction == "sum" and aux_mean.lambda_aux == base.lambda_aux
     assert with_variant(base, "ortho_proj").ortho_projection == "gram_schmidt" and base.ortho_projection == "none"
     assert with_variant(base, "mof_ensemble").weighting == "uniform"
     # canonical outside the expert set is allowed (the scheduler frame is a free choice)
