@@ -332,7 +332,7 @@ def run(args: argparse.Namespace) -> int:
         "cpu_count": os.cpu_count(), "repeats": args.repeats, "configs": {}, "device": args.device,
         "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
         "batched_linear_backend": "avx512 kernel" if kernel_available()[0] else f"torch.baddbmm ({kernel_available()[1]})",
-        "batched_linear_backend_bf16": "avx512-bf16 kernel" if kernel_available_bf16()[0] else f"torch.baddbmm ({kernel_available_bf16()[1]})",
+        "batched_linear_backend_bf16": "avx512 bf16-weight kernel" if kernel_available_bf16()[0] else f"torch.baddbmm ({kernel_available_bf16()[1]})",
         # 1-minute load average before and after: other processes on a shared machine inflate
         # every figure (the per-operator overhead of the loop most)
         "load_average_before": round(os.getloadavg()[0], 2),

@@ -36,8 +36,9 @@ enabled the stacked tensors are ``torch.stack`` of the parameters (differentiabl
 per call), so gradients flow to every expert's own parameters.
 
 bf16 (`StackedUnet1D.bind(torch.bfloat16)`): the stacked weights are stored in bf16 (the
-experts' parameters then are bf16 views too); each product rounds its fp32 input to bf16 and
-returns fp32 (`skinny_gemm.batched_linear`), so activations, normalisations and the FiLM
+experts' parameters then are bf16 views too); each product multiplies the bf16 weights by its
+fp32 input with fp32 accumulation and returns fp32 (`skinny_gemm.batched_linear`; its torch
+fallback rounds the input to bf16 first), so activations, normalisations and the FiLM
 arithmetic between products stay fp32.
 """
 
@@ -202,10 +203,6 @@ class _Conv:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """x (E, B, T, C) → (E, B, T', O)."""
         e, b, t, c = x.shape
-        if self.weight.dtype == torch.bfloat16:
-            # the product rounds its input to bf16 anyway: round x before the patches are copied out,
-            # not the κ-times larger patch matrix after (the same bf16 values, half the bytes copied)
-            x = x.to(torch.bfloat16)
         if self.kernel == 1 and self.stride == 1:
             cols = x.reshape(e, b * t, c)
             t_out = t

@@ -9,10 +9,9 @@ OpenMP task (torch's own OpenMP runtime, so no second thread pool competes for t
 The sum order differs from MKL's, so results agree to float round-off (tests: 1e-4).
 
 bf16 weights (the bf16 inference path) go through a second kernel of the same shape, built from
-its own source (AVX-512 BF16, ``vdpbf16ps``: 32 bf16 products per instruction, fp32
-accumulation): X is rounded to bf16, Y is fp32, and each W row is half the bytes to stream.
-Without AVX-512 BF16 (or outside the size range) ``torch.baddbmm`` in bf16 runs instead
-(`kernel_available_bf16()`).
+its own source: each bf16 W row is streamed (half the bytes) and widened to fp32 in registers,
+X stays fp32, so every product is exact and accumulates in fp32. Outside the size range
+``torch.baddbmm`` in bf16 runs instead (X rounded to bf16; `kernel_available_bf16()`).
 
 The C source is compiled on first use with the system C compiler (``cc -O3 -march=native
 -fopenmp``) into ``$MOF_KERNEL_CACHE`` (default ``~/.cache/mof/kernels``), keyed by a hash of
@@ -41,6 +40,11 @@ import torch
 #: N=4, O=1024, K=5120: 4.8 ms vs 11.1 ms), is even at N = 16, and loses for N = 32 or K ≤ 256.
 MAX_ROWS = 16
 MIN_REDUCTION = 512
+#: the bf16-weight kernel's row limit: it widens each W vector once per 4 input rows, so for 16
+#: rows torch's bf16 product (oneDNN) is faster (1 thread, E=4, N=16, O=256, K=1280: 0.27 vs
+#: 0.49 ms), for 8 rows even (0.23 ms each at K=1280), and for 4 rows 2× slower (O=1024, K=5120:
+#: 4.2 vs 2.0 ms).
+MAX_ROWS_BF16 = 8
 
 _SOURCE = r"""
 #include <immintrin.h>
@@ -92,9 +96,13 @@ int mof_batched_linear(const float* X, const float* W, const float* bias, float*
 }
 """
 
-#: the bf16 variant (weights and inputs bf16, fp32 accumulation and output): AVX-512 BF16's
-#: ``vdpbf16ps`` takes 32 bf16 pairs per instruction, so each W row is half the bytes to stream.
-#: Its own library: a CPU or compiler without AVX-512 BF16 keeps the fp32 kernel.
+#: the bf16 variant (bf16 weights, fp32 inputs, accumulation and output): each W row is half the
+#: bytes to stream, and it is widened to fp32 in registers (bf16 is the top half of an fp32: a
+#: zero-extend and a 16-bit shift) for fp32 FMAs. This beats AVX-512 BF16's ``vdpbf16ps`` on the
+#: CI CPU: that instruction ran at 1.6 G/s against 6.4 G/s for the 512-bit FMA (32 vs 16
+#: products each), so the dot-product kernel was compute-bound for N ≥ 4 (measured 1 thread, E=4,
+#: N=4, O=2048, K=10240: 13.5 → 12.2 ms); and X needs no rounding to bf16, so each product is
+#: exact (the weight's bf16 value times the fp32 input). AVX-512F only: no BF16 extension needed.
 _SOURCE_BF16 = r"""
 #include <immintrin.h>
 #include <stddef.h>
@@ -102,28 +110,31 @@ _SOURCE_BF16 = r"""
 #include <string.h>
 
 static inline float bf16_to_float(uint16_t v) { uint32_t u = (uint32_t)v << 16; float f; memcpy(&f, &u, 4); return f; }
+/* 16 bf16 → 16 fp32: the bf16 bits are the upper half of the fp32 ones */
+static inline __m512 widen16(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
 
-static inline void block4x4_bf16(const uint16_t* w, const uint16_t* x, long K, int ro, int rn, float* out) {
+/* out[i*4 + j] = <w row i (bf16), x row j (fp32)> for ro <= 4 rows of w and rn <= 4 rows of x. */
+static inline void block4x4_bf16(const uint16_t* w, const float* x, long K, int ro, int rn, float* out) {
     __m512 acc[4][4];
     for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_setzero_ps();
     long k = 0;
-    for (; k + 32 <= K; k += 32) {
-        __m512bh xv[4], wv[4];
-        for (int j = 0; j < 4; j++) xv[j] = (__m512bh)(j < rn ? _mm512_loadu_si512(x + j * K + k) : _mm512_setzero_si512());
-        for (int i = 0; i < 4; i++) wv[i] = (__m512bh)(i < ro ? _mm512_loadu_si512(w + i * K + k) : _mm512_setzero_si512());
-        for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_dpbf16_ps(acc[i][j], wv[i], xv[j]);
+    for (; k + 16 <= K; k += 16) {
+        __m512 xv[4], wv[4];
+        for (int j = 0; j < 4; j++) xv[j] = j < rn ? _mm512_loadu_ps(x + j * K + k) : _mm512_setzero_ps();
+        for (int i = 0; i < 4; i++) wv[i] = i < ro ? widen16(_mm256_loadu_si256((const __m256i*)(w + i * K + k))) : _mm512_setzero_ps();
+        for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_fmadd_ps(wv[i], xv[j], acc[i][j]);
     }
     if (k < K) {
-        __mmask32 m = (__mmask32)((1ull << (K - k)) - 1ull);
-        __m512bh xv[4], wv[4];
-        for (int j = 0; j < 4; j++) xv[j] = (__m512bh)(j < rn ? _mm512_maskz_loadu_epi16(m, x + j * K + k) : _mm512_setzero_si512());
-        for (int i = 0; i < 4; i++) wv[i] = (__m512bh)(i < ro ? _mm512_maskz_loadu_epi16(m, w + i * K + k) : _mm512_setzero_si512());
-        for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_dpbf16_ps(acc[i][j], wv[i], xv[j]);
+        __mmask16 m = (__mmask16)((1u << (K - k)) - 1u);
+        __m512 xv[4], wv[4];
+        for (int j = 0; j < 4; j++) xv[j] = j < rn ? _mm512_maskz_loadu_ps(m, x + j * K + k) : _mm512_setzero_ps();
+        for (int i = 0; i < 4; i++) wv[i] = i < ro ? widen16(_mm256_maskz_loadu_epi16(m, w + i * K + k)) : _mm512_setzero_ps();
+        for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_fmadd_ps(wv[i], xv[j], acc[i][j]);
     }
     for (int i = 0; i < ro; i++) for (int j = 0; j < rn; j++) out[i * 4 + j] = _mm512_reduce_add_ps(acc[i][j]);
 }
 
-int mof_batched_linear_bf16(const uint16_t* X, const uint16_t* W, const uint16_t* bias, float* Y,
+int mof_batched_linear_bf16(const float* X, const uint16_t* W, const uint16_t* bias, float* Y,
                             long E, long N, long O, long K, int nthreads) {
     long ob = (O + 3) / 4;
     #pragma omp parallel for collapse(2) schedule(dynamic, 8) num_threads(nthreads)
@@ -176,13 +187,6 @@ def _writable_cache_dir() -> Path:
         except OSError:
             continue
     raise RuntimeError(f"no writable directory for the compiled kernel (tried {_cache_dir()})")
-
-
-def _cpu_has_avx512_bf16() -> bool:
-    try:
-        return "avx512_bf16" in Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
 
 
 def cpu_identity(cpuinfo: str | None = None) -> str:
@@ -266,8 +270,6 @@ def _library_bf16() -> ctypes.CDLL | None:
         if _lib_bf16 is None and _load_error_bf16 is None:
             if os.environ.get("MOF_DISABLE_KERNEL"):
                 _load_error_bf16 = "disabled by MOF_DISABLE_KERNEL"
-            elif not _cpu_has_avx512_bf16():
-                _load_error_bf16 = "the CPU has no AVX-512 BF16"
             else:
                 try:
                     _lib_bf16 = _build(_SOURCE_BF16, "mof_batched_linear_bf16")
@@ -277,9 +279,9 @@ def _library_bf16() -> ctypes.CDLL | None:
 
 
 def kernel_available_bf16() -> tuple[bool, str]:
-    """(True, "avx512-bf16 kernel") or (False, why not): what `batched_linear` runs for bf16 weights."""
+    """(True, "avx512 bf16-weight kernel") or (False, why not): what `batched_linear` runs for bf16 weights."""
     lib = _library_bf16()
-    return (True, "avx512-bf16 kernel") if lib is not None else (False, _load_error_bf16 or "unknown")
+    return (True, "avx512 bf16-weight kernel") if lib is not None else (False, _load_error_bf16 or "unknown")
 
 
 def kernel_available() -> tuple[bool, str]:
@@ -298,9 +300,10 @@ def batched_linear_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
 def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """Y (E, N, O) = X (E, N, K) W (E, O, K)ᵀ + b (E, O), with the streaming kernel when it applies.
 
-    bf16 weights (the bf16 inference path): X is rounded to bf16, the products accumulate in
-    fp32 and Y is fp32 (the activations between layers stay fp32; only the weights and the
-    multiplication are bf16)."""
+    bf16 weights (the bf16 inference path): the kernel multiplies each bf16 weight by the fp32
+    input exactly and accumulates in fp32; Y is fp32 (the activations between layers stay fp32;
+    only the weights are bf16). The torch fallback (`batched_linear_bf16_torch`) rounds X to
+    bf16 first, as a bf16 matmul does."""
     e, n, k = x.shape
     if weight.shape[0] != e or weight.shape[2] != k or (bias is not None and bias.shape != weight.shape[:2]):
         raise ValueError(f"batched_linear: x {tuple(x.shape)}, weight {tuple(weight.shape)}, bias "
@@ -325,7 +328,8 @@ def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
 
 
 def batched_linear_bf16_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """Reference of the bf16 path: bf16 X and W, product in torch (oneDNN), fp32 Y."""
+    """The bf16 path without the kernel: bf16 X and W, product in torch (oneDNN), fp32 Y. It
+    rounds X to bf16 (the kernel does not), so it agrees with the kernel to bf16 rounding."""
     xb = x.to(torch.bfloat16)
     if bias is None:
         return torch.bmm(xb, weight.transpose(1, 2)).to(torch.float32)
@@ -335,17 +339,17 @@ def batched_linear_bf16_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch
 def _batched_linear_bf16(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     e, n, k = x.shape
     use_kernel = (
-        n <= MAX_ROWS and k >= MIN_REDUCTION and x.device.type == "cpu"
+        n <= MAX_ROWS_BF16 and k >= MIN_REDUCTION and x.device.type == "cpu"
         and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
     )
     lib = _library_bf16() if use_kernel else None
     if lib is None:
         return batched_linear_bf16_torch(x, weight, bias)
-    xb = x.to(torch.bfloat16).contiguous()
+    xf = x.to(torch.float32).contiguous()
     weight = weight.contiguous()
     if bias is not None:
         bias = bias.to(torch.bfloat16).contiguous()
     y = torch.empty((e, n, weight.shape[1]), dtype=torch.float32)
-    lib.mof_batched_linear_bf16(xb.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
+    lib.mof_batched_linear_bf16(xf.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
                                 e, n, weight.shape[1], k, torch.get_num_threads())
     return y

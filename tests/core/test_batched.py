@@ -163,15 +163,16 @@ def test_batched_linear_kernel_equals_torch(shape: tuple[int, int, int, int], mo
 
 @pytest.mark.parametrize("shape", [(1, 1, 1, 1), (3, 5, 7, 519), (2, 4, 1027, 515), (4, 16, 33, 1024), (2, 13, 5, 700), (2, 6, 8, 33)])
 def test_batched_linear_bf16_kernel_equals_torch(shape: tuple[int, int, int, int], monkeypatch: pytest.MonkeyPatch) -> None:
-    # bf16 weights: both paths round X to bf16 and accumulate in fp32; only the sum order differs
+    # bf16 weights: the kernel multiplies them by the fp32 X exactly and accumulates in fp32; the
+    # torch fallback rounds X to bf16 first (a bf16 matmul)
     e, n, o, k = shape
     monkeypatch.setattr(skinny_gemm, "MIN_REDUCTION", 1)
-    monkeypatch.setattr(skinny_gemm, "MAX_ROWS", 64)
+    monkeypatch.setattr(skinny_gemm, "MAX_ROWS_BF16", 64)
     g = torch.Generator().manual_seed(0)
     x = torch.randn(e, n, k, generator=g)
     w, b = torch.randn(e, o, k, generator=g).bfloat16(), torch.randn(e, o, generator=g).bfloat16()
     with torch.no_grad():
-        ref = torch.baddbmm(b.float()[:, None], x.bfloat16().float(), w.float().transpose(1, 2))  # exact products
+        ref = torch.baddbmm(b.float()[:, None], x, w.float().transpose(1, 2))  # exact products of fp32 X
         for bias in (b, None):
             out = skinny_gemm.batched_linear(x, w, bias)
             assert out.dtype == torch.float32 and out.shape == (e, n, o)
@@ -215,9 +216,8 @@ def test_kernel_is_built_on_this_machine() -> None:
     if not skinny_gemm._cpu_has_avx512():
         pytest.skip("no AVX-512 on this CPU: the torch path is used (" + why + ")")
     assert available, why
-    if "avx512_bf16" in open("/proc/cpuinfo").read():
-        available, why = skinny_gemm.kernel_available_bf16()
-        assert available, why
+    available, why = skinny_gemm.kernel_available_bf16()  # AVX-512F is all it needs
+    assert available, why
 
 
 def test_experts_must_share_an_architecture() -> None:
