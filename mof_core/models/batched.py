@@ -12,7 +12,8 @@ for the skinny inference case, ``torch.baddbmm`` otherwise):
 * ConvTranspose1d (κ=4, s=2, p=1, Diffusion Policy's upsampler) as one product
   Y_e = x_e W_e ∈ ℝ^{BT×O×4} followed by the overlap-add
   y[2t] = Y₁[t] + Y₃[t−1],  y[2t+1] = Y₂[t] + Y₀[t+1];
-* GroupNorm per (expert, sample, group) over (channels of the group, time);
+* GroupNorm per (expert, sample, group) over (channels of the group, time), with the Mish
+  after it and the FiLM after that in one pass (`fused_norm.group_norm_mish`);
 * FiLM: all residual blocks' conditioning Linears are one stacked matrix, so the FiLM
   parameters of every denoising step of a chunk are one product per chunk (`film_table`)
   instead of one small product per block per step. This is exact: the FiLM input
@@ -55,6 +56,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mof_core.models.dit import DiTBlock, DiTDenoiser
+from mof_core.models.fused_norm import group_norm_mish
 from mof_core.models.skinny_gemm import batched_linear
 from mof_core.models.unet1d import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
 
@@ -237,23 +239,16 @@ class _ConvTranspose:
 
 
 class _GroupNorm:
-    """Stacked GroupNorm over (E, B, T, C): statistics per (e, b, group) over (T, C/G).
-
-    Computed as one ``F.group_norm`` of the (B, E·C, T) rearrangement with E·G groups: group
-    e·G + g of sample b is expert e's group g, its affine parameters the experts' concatenated
-    (E·C,) weights. One fused kernel instead of five small ops (var_mean, sub, rsqrt, mul,
-    addcmul): ~110 → ~30 µs a call at batch 1 on the 2-core CPU, 17 calls a denoising step."""
+    """Stacked GroupNorm parameters over (E, B, T, C): statistics per (e, b, group) over
+    (T, C/G); the affine parameters the experts' concatenated (E·C,) weights (views when aliased).
+    Applied with the Mish after it (and the FiLM after that) by `fused_norm.group_norm_mish`:
+    one pass over the activations instead of the permuted ``F.group_norm``, the copy back to
+    channels-last, ``F.mish`` and ``torch.addcmul``."""
 
     def __init__(self, norms: Sequence[nn.GroupNorm], src: _Source) -> None:
         self.groups, self.eps = norms[0].num_groups, norms[0].eps
         self.weight = src.stack([n.weight for n in norms]).reshape(-1)  # (E·C,), a view when aliased
         self.bias = src.stack([n.bias for n in norms]).reshape(-1)
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        e, b, t, c = x.shape
-        weight, bias = self.weight.to(x.dtype), self.bias.to(x.dtype)  # bf16-stored: the fp32 copy of 2·E·C numbers
-        y = F.group_norm(x.permute(1, 0, 3, 2).reshape(b, e * c, t), e * self.groups, weight, bias, self.eps)
-        return y.view(b, e, c, t).permute(1, 0, 3, 2).contiguous()  # back to (E, B, T, C)
 
 
 class _ConvBlock:
@@ -261,8 +256,10 @@ class _ConvBlock:
         self.conv = _Conv([b.block[0] for b in blocks], src)  # type: ignore[misc]
         self.norm = _GroupNorm([b.block[1] for b in blocks], src)  # type: ignore[misc]
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        return F.mish(self.norm(self.conv(x)))
+    def __call__(self, x: torch.Tensor, film: torch.Tensor | None = None, film_scale: bool = False) -> torch.Tensor:
+        """Mish(GroupNorm(conv(x))), then FiLM with ``film`` (E, B, C or 2C) when given."""
+        n = self.norm
+        return group_norm_mish(self.conv(x), n.groups, n.weight, n.bias, n.eps, film, film_scale)
 
 
 class _ResBlock:
@@ -276,13 +273,9 @@ class _ResBlock:
         self.residual = _Conv([b.residual_conv for b in blocks], src) if isinstance(blocks[0].residual_conv, nn.Conv1d) else None  # type: ignore[misc]
 
     def __call__(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
-        """x (E, B, T, C); film (E, B, F_total) FiLM table of this step (this block reads its columns)."""
-        out = self.block0(x)
-        emb = film[:, :, None, self.film_offset : self.film_offset + self.film_width]  # (E, B, 1, F)
-        if self.scale:
-            out = torch.addcmul(emb[..., self.out_channels :], emb[..., : self.out_channels], out)
-        else:
-            out = out + emb
+        """x (E, B, T, C); film (E, B, F_total) FiLM table of this step (this block reads its columns:
+        the scale then the bias with ``cond_predict_scale``, else the bias)."""
+        out = self.block0(x, film[:, :, self.film_offset : self.film_offset + self.film_width], self.scale)
         out = self.block1(out)
         return out + (x if self.residual is None else self.residual(x))
 

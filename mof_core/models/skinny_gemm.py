@@ -31,6 +31,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -221,7 +222,19 @@ def kernel_cache_key(source: str, compiler_version: str, cpu: str | None = None)
     return hashlib.sha256("\0".join([source, " ".join(_FLAGS), compiler_version, cpu]).encode()).hexdigest()[:16]
 
 
-def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear") -> ctypes.CDLL:
+#: the linear kernels' C signature: X, W, bias, Y, then E, N, O, K, then the thread count
+_LINEAR_ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_int]
+
+
+def build_kernel(source: str, symbol: str, argtypes: Sequence[type] | None = None, restype: type = ctypes.c_int) -> ctypes.CDLL:
+    """Compile `source` (C, AVX-512) into the kernel cache unless it is there, load it and type
+    `symbol` (default: the linear kernels' signature). Raises RuntimeError without a compiler or
+    AVX-512, or when the compilation fails."""
+    return _build(source, symbol, argtypes, restype)
+
+
+def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: Sequence[type] | None = None,
+           restype: type = ctypes.c_int) -> ctypes.CDLL:
     cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if cc is None:
         raise RuntimeError("no C compiler (cc / gcc) on PATH")
@@ -241,8 +254,8 @@ def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear") -> ctypes.
             os.replace(out, target)  # atomic: concurrent builders race harmlessly
     lib = ctypes.CDLL(str(target))
     fn = getattr(lib, symbol)
-    fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_int]
-    fn.restype = ctypes.c_int
+    fn.argtypes = _LINEAR_ARGTYPES if argtypes is None else list(argtypes)
+    fn.restype = restype
     return lib
 
 
