@@ -32,6 +32,7 @@ import os
 import platform
 import sys
 import time
+from typing import cast
 
 import numpy as np
 
@@ -53,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run the loop under SCHED_FIFO priority 10 (as a robot's control process); without the privilege, "
         "runs at normal priority and says so",
     )
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="runs of the same deterministic cycles (the per-cycle minimum over them is the code's own time)")
+    parser.add_argument("--no-reference", action="store_true", help="skip the constant-work reference loop")
     parser.add_argument(
         "--gc",
         choices=("outside", "auto"),
@@ -115,11 +119,13 @@ def run_benchmark(
     progress: bool = True,
     pause_every: int = 0,
     collector: str = "outside",
+    keep_samples: bool = False,
 ) -> dict[str, object]:
     """Run the benchmark; ``pause_every`` > 0 sleeps 1 ms (untimed) after that many cycles, which
     keeps a SCHED_FIFO loop under the kernel's real-time throttling (95 % of each second).
     ``collector``: "outside" (gc between cycles, untimed in ``cycle``, timed as ``gc_after_cycle``)
-    or "auto" (CPython's automatic collection, wherever it lands)."""
+    or "auto" (CPython's automatic collection, wherever it lands). ``keep_samples``: the timed
+    cycles' wall-clock seconds under ``"cycle_samples_s"`` (an array, not JSON)."""
     import pinocchio as pin
     from tqdm import tqdm
 
@@ -255,7 +261,43 @@ def run_benchmark(
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
     }
+    if keep_samples:
+        result["cycle_samples_s"] = cycle_s[timed].copy()
     return result
+
+
+def tail_ratio(samples: np.ndarray) -> float:
+    """p99 / median of per-cycle times: the tail the issue bounds by 2."""
+    return round(float(np.percentile(samples, 99) / np.median(samples)), 3)
+
+
+def reference_workload(target_s: float, cycles: int, warmup: int = 200) -> tuple[np.ndarray, int]:
+    """Per-cycle wall-clock seconds of a constant workload whose median is about ``target_s``:
+    the same small numpy products and Python arithmetic every cycle (no branches, no input), so
+    its spread is the machine's (preemption, caches, the hypervisor), not the work's. Returns the
+    timed cycles and the number of work units per cycle."""
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(22, 22)), rng.normal(size=(22, 12))
+    out = np.empty((22, 12))
+
+    def unit() -> float:
+        np.matmul(a, b, out=out)
+        np.maximum(out, 0.0, out=out)
+        return float(out[0, 0]) * 0.5 + 1.0
+
+    probe = 2000
+    start = time.perf_counter()
+    for _ in range(probe):
+        unit()
+    per_unit = (time.perf_counter() - start) / probe
+    units = max(1, round(target_s / per_unit))
+    samples = np.zeros(warmup + cycles)
+    for n in range(warmup + cycles):
+        t0 = time.perf_counter()
+        for _ in range(units):
+            unit()
+        samples[n] = time.perf_counter() - t0
+    return samples[warmup:], units
 
 
 def run(args: argparse.Namespace) -> int:
@@ -277,14 +319,46 @@ def run(args: argparse.Namespace) -> int:
         except (AttributeError, PermissionError, OSError) as exc:
             realtime_error = f"SCHED_FIFO not permitted ({exc}): ran at normal priority"
             print(f"mof bench controller: --realtime: {realtime_error}", file=sys.stderr)
+    if args.repeats < 1:
+        raise SystemExit("mof bench controller: --repeats must be >= 1")
+    runs: list[dict[str, object]] = []
+    reference: tuple[np.ndarray, int] | None = None
     try:
-        result = run_benchmark(
-            args.cycles, args.warmup, args.replan_period, args.radius, args.period, not args.json,
-            pause_every=20 if realtime else 0, collector=args.gc,
-        )  # fmt: skip
+        for _ in range(args.repeats):
+            runs.append(run_benchmark(
+                args.cycles, args.warmup, args.replan_period, args.radius, args.period, not args.json,
+                pause_every=20 if realtime else 0, collector=args.gc, keep_samples=True,
+            ))  # fmt: skip
+        if not args.no_reference:
+            # as long as the code's own cycle: the median of the per-cycle minima over the runs
+            fastest = np.min([cast(np.ndarray, r["cycle_samples_s"]) for r in runs], axis=0)
+            reference = reference_workload(float(np.median(fastest)), args.cycles, args.warmup)
     finally:
         if realtime:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    samples = [cast(np.ndarray, r.pop("cycle_samples_s")) for r in runs]
+    # the first run keeps the established fields; every run's figures and the tail come after
+    result = runs[0]
+    result["repeats"] = args.repeats
+    result["p99_over_median"] = tail_ratio(samples[0])
+    result["runs"] = [
+        {k: cast(dict[str, float], r["cycle"])[k] for k in ("median_us", "p99_us", "p999_us")} | {"p99_over_median": tail_ratio(x)}
+        for r, x in zip(runs, samples)
+    ]
+    result["meets_tail"] = bool(all(
+        cast(dict[str, float], r["cycle"])["p99_us"] <= BUDGET_P99_S * 1e6 and tail_ratio(x) <= 2.0 for r, x in zip(runs, samples)
+    ))  # fmt: skip
+    if len(samples) > 1:
+        # the cycles are the same in every run: what is slow in all of them is the code's own
+        # cost; what is slow in one run only is the machine's
+        stacked = np.stack(samples)
+        fastest = stacked.min(axis=0)
+        result["cycle_min_over_repeats"] = _stats(fastest) | {"p99_over_median": tail_ratio(fastest)}
+        r = np.corrcoef(stacked)
+        result["repeat_correlation"] = round(float(r[np.triu_indices(len(samples), 1)].mean()), 3)
+    if reference is not None:
+        ref, units = reference
+        result["reference_workload"] = _stats(ref) | {"p99_over_median": tail_ratio(ref), "units": units}
     result["realtime"] = realtime
     result["realtime_requested"] = bool(args.realtime)
     if realtime_error:
@@ -297,6 +371,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"controller cycle over {args.cycles} cycles: median {c['median_us']} µs, p99 {c['p99_us']} µs, "  # type: ignore[index]
             f"max {c['max_us']} µs (budget p99 ≤ {BUDGET_P99_S * 1e6:.0f} µs: "  # type: ignore[index]
-            f"{'met' if result['meets_budget'] else 'MISSED'})"
+            f"{'met' if result['meets_budget'] else 'MISSED'}); p99/median {result['p99_over_median']}"
+            + (f", constant-work reference {result['reference_workload']['p99_over_median']}"  # type: ignore[index]
+               if "reference_workload" in result else "")
         )
     return 0

@@ -35,6 +35,25 @@ def test_threads_sets_openblas_at_run_time(threads: int) -> None:
     assert result["modes"] == {"tracking": 40}
 
 
+def test_repeats_report_each_run_the_per_cycle_minimum_and_a_constant_work_reference() -> None:
+    result = _bench("--repeats", "3")
+    runs = result["runs"]
+    assert isinstance(runs, list) and len(runs) == 3 and result["repeats"] == 3
+    assert runs[0]["median_us"] == result["cycle"]["median_us"]  # type: ignore[index]  # the first run keeps the old fields
+    fastest = result["cycle_min_over_repeats"]
+    assert isinstance(fastest, dict)
+    # the per-cycle minimum over the runs is at most every run, percentile by percentile
+    for key in ("median_us", "p99_us"):
+        assert fastest[key] <= min(r[key] for r in runs) + 0.1
+    assert -1.0 <= float(result["repeat_correlation"]) <= 1.0  # type: ignore[arg-type]
+    ref = result["reference_workload"]
+    assert isinstance(ref, dict) and ref["units"] >= 1 and ref["median_us"] > 0 and ref["p99_over_median"] >= 1.0
+    assert all(r["p99_over_median"] >= 1.0 for r in runs)
+    assert result["meets_tail"] == all(r["p99_us"] <= 500.0 and r["p99_over_median"] <= 2.0 for r in runs)
+    single = _bench("--repeats", "1", "--no-reference")
+    assert len(single["runs"]) == 1 and "cycle_min_over_repeats" not in single and "reference_workload" not in single  # type: ignore[arg-type]
+
+
 def test_realtime_runs_or_says_why() -> None:
     result = _bench("--realtime")
     assert result["realtime_requested"] is True
