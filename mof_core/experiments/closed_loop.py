@@ -462,6 +462,88 @@ def ablation_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, dict[s
     return deltas
 
 
+#: A difference counts as measured when it is more than this many standard errors from zero
+#: (≈ 95 % two-sided for a normal estimate); otherwise the claim is "not resolved".
+CLAIM_SE = 2.0
+
+#: The paper's figures for each claim (its sim benchmark averages, points; Tables 1–3).
+PAPER_FIGURES = {
+    "Q1": "15.0 (oracle 63.8 vs worst 48.8)",
+    "Q2:mof_moe": "+3.0", "Q2:mof_ensemble": "+2.1",
+    "Q3:mof_ensemble+ortho_proj": "-65.9 (to 0.0 %)", "Q3:mof_moe+ortho_proj": "-7.0",
+    "no_aux": "-8.0", "without_best": "-6.2 without its best frame", "canonical": "within ±2.5",
+}
+
+
+def _verdict(delta: float, sem: float) -> str:
+    """"positive" / "negative" when |Δ| > CLAIM_SE · SE (an SE of 0 with Δ ≠ 0 counts), else "not resolved"."""
+    if delta > CLAIM_SE * sem and delta > 0:
+        return "positive"
+    if delta < -CLAIM_SE * sem and delta < 0:
+        return "negative"
+    return "not resolved"
+
+
+def paper_claims(variants: dict[str, dict[str, Any]], oracle: str | None, worst: str | None) -> list[dict[str, Any]]:
+    """The paper's claims checked on the merged variants (after `oracle_comparison` and
+    `ablation_comparison` filled ``delta_to_oracle`` / ``delta_to_base``; fractions, 0.05 = 5
+    points), each with Δ ± SE, a verdict by the `CLAIM_SE` rule and the paper's figure:
+
+    * Q1, the action frame matters: oracle − worst single-frame DP > 0;
+    * Q2, MoF-MoE and MoF-Ensemble match or beat the oracle: Δ to the oracle not negative
+      ("holds" when positive or not resolved, "beats" when positive);
+    * Q3, the authors' Gram-Schmidt projection (``+ortho_proj``) hurts: Δ to the base negative;
+    * the other ablations of Table 3 present (``+no_aux``, ``+aux_mean``, ``+without_<frame>``,
+      ``+canonical_<frame>``): Δ to the base with its verdict (the paper: −8.0, −6.2 for its best
+      frame, within ±2.5)."""
+    claims: list[dict[str, Any]] = []
+    if oracle is not None and worst is not None and worst != oracle:
+        o, w = variants[oracle], variants[worst]
+        delta, sem = o["success_rate"] - w["success_rate"], math.hypot(o["success_rate_sem"], w["success_rate_sem"])
+        verdict = _verdict(delta, sem)
+        claims.append({"claim": "Q1", "what": f"the action frame matters: oracle {oracle} − worst {worst}",
+                       "delta": delta, "delta_sem": sem, "verdict": verdict,
+                       "holds": verdict == "positive", "paper": PAPER_FIGURES["Q1"]})
+    for name in ("mof_moe", "mof_ensemble"):
+        v = variants.get(name)
+        if v is not None and "delta_to_oracle" in v and oracle is not None:
+            verdict = _verdict(v["delta_to_oracle"], v["delta_to_oracle_sem"])
+            claims.append({"claim": "Q2", "what": f"{name} matches or beats the oracle frame ({oracle})",
+                           "variant": name, "delta": v["delta_to_oracle"], "delta_sem": v["delta_to_oracle_sem"],
+                           "verdict": verdict, "holds": verdict != "negative", "beats": verdict == "positive",
+                           "paper": PAPER_FIGURES[f"Q2:{name}"]})
+    for name, v in variants.items():
+        if "delta_to_base" not in v:
+            continue
+        modifier = name.rpartition("+")[2]
+        verdict = _verdict(v["delta_to_base"], v["delta_to_base_sem"])
+        row = {"variant": name, "delta": v["delta_to_base"], "delta_sem": v["delta_to_base_sem"], "verdict": verdict}
+        if modifier == "ortho_proj":
+            claims.append({"claim": "Q3", "what": f"the Gram-Schmidt projection hurts {v['ablation_of']}", **row,
+                           "holds": verdict == "negative", "paper": PAPER_FIGURES.get(f"Q3:{name}", "")})
+        elif modifier in ("no_aux", "aux_mean") or modifier.startswith(("without_", "canonical_")):
+            key = "without_best" if modifier.startswith("without_") else "canonical" if modifier.startswith("canonical_") else modifier
+            claims.append({"claim": "ablation", "what": f"{modifier} against {v['ablation_of']}", **row,
+                           "paper": PAPER_FIGURES.get(key, "")})
+    return claims
+
+
+def format_claims(claims: list[dict[str, Any]]) -> list[str]:
+    """Markdown lines of `paper_claims` (points ± SE, the verdict, the paper's figure)."""
+    lines = []
+    for c in claims:
+        figure = f"{_points(c['delta'], signed=True)} ± {_points(c['delta_sem'])} points"
+        if c["claim"] == "ablation":
+            head = f"- {c['what']}: {figure}, {c['verdict']}"
+        else:
+            state = "holds" if c["holds"] else "does not hold"
+            if c["claim"] == "Q2" and c["holds"]:
+                state = "holds (beats it)" if c.get("beats") else "holds (within the errors)"
+            head = f"- **{c['claim']}**, {c['what']}: {figure}: **{state}**"
+        lines.append(head + (f" (the paper: {c['paper']})." if c.get("paper") else "."))
+    return lines
+
+
 def merge(out: str | Path) -> dict[str, Any]:
     """Combine every finished cell of ``OUT`` (its settings from ``settings.json``): per variant
     the mean success over its seeds ± SE, the oracle comparison, the cells not finished yet;
@@ -495,7 +577,9 @@ def merge(out: str | Path) -> dict[str, Any]:
         variants[name]["delta_to_base"], variants[name]["delta_to_base_sem"] = d["delta"], d["delta_sem"]
     results = {"settings": settings.to_dict(), "eval_seeds": [settings.eval_seeds()[0], settings.eval_seeds()[-1]],
                "variants": variants, "oracle_frame": comparison["oracle"], "worst_frame": comparison["worst"],
-               "worst_minus_oracle": comparison["worst_minus_oracle"], "missing_cells": missing, "cells": cells}
+               "worst_minus_oracle": comparison["worst_minus_oracle"],
+               "claims": paper_claims(variants, comparison["oracle"], comparison["worst"]),
+               "missing_cells": missing, "cells": cells}
     if ROUTER_VARIANT in cells:
         results["router"] = router_analysis(settings, out, cells[ROUTER_VARIANT], variants[ROUTER_VARIANT])
     _write_json(out / RESULTS_FILE, results)
@@ -579,6 +663,12 @@ def format_table(results: dict[str, Any]) -> str:
         lines.append("")
         lines.append(f"Worst frame: {worst} ({_points(results['worst_minus_oracle'], signed=True)} points "
                      "from the oracle).")
+    claims = results.get("claims") or []
+    if claims:
+        lines.append("")
+        lines.append(f"The paper's claims (a difference is resolved beyond {CLAIM_SE:g} standard errors):")
+        lines.append("")
+        lines.extend(format_claims(claims))
     router = results.get("router")
     if router is not None and "amplitude" in router:
         lines.append("")

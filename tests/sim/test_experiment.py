@@ -25,9 +25,11 @@ from mof_core.experiments.closed_loop import (
     ExperimentSettings,
     ablation_comparison,
     cell_dir,
+    format_claims,
     format_table,
     merge,
     oracle_comparison,
+    paper_claims,
     parse_cell,
 )
 from sim_bridge.tasks import EVAL_SEEDS
@@ -164,6 +166,40 @@ def test_an_ablation_is_compared_with_the_variant_it_ablates() -> None:
     assert nested["base"] == "mof_moe+ortho_proj" and math.isclose(nested["delta"], -0.10)
 
 
+def test_the_papers_claims_are_judged_by_their_standard_errors() -> None:
+    """Q1 (oracle − worst frame), Q2 (MoF against the oracle) and Q3 (the projection against
+    its base) with Δ ± SE and the 2-SE verdict; the other ablations reported with theirs."""
+    variants = {k: {"success_rate": m, "success_rate_sem": e} for k, (m, e) in {
+        "dp_base": (0.70, 0.05), "dp_left": (0.60, 0.05), "dp_base_rel": (0.25, 0.05),
+        "mof_moe": (0.75, 0.04),  # +5 ± 6.4 over the oracle: not resolved, so Q2 holds "within the errors"
+        "mof_ensemble": (0.95, 0.02),  # +25 ± 5.4: beats it
+        "mof_moe+ortho_proj": (0.70, 0.04),  # −5 ± 5.7: not resolved, so Q3 does not hold for MoE
+        "mof_ensemble+ortho_proj": (0.0, 0.0),  # −95 ± 2: holds
+        "mof_moe+no_aux": (0.90, 0.01), "mof_moe+canonical_left": (0.74, 0.04)}.items()}
+    comparison = oracle_comparison(variants)
+    for name, d in comparison["delta_to_oracle"].items():
+        variants[name]["delta_to_oracle"], variants[name]["delta_to_oracle_sem"] = d["delta"], d["delta_sem"]
+    for name, d in ablation_comparison(variants).items():
+        variants[name]["ablation_of"] = d["base"]
+        variants[name]["delta_to_base"], variants[name]["delta_to_base_sem"] = d["delta"], d["delta_sem"]
+    claims = {(c["claim"], c.get("variant")): c for c in paper_claims(variants, comparison["oracle"], comparison["worst"])}
+    q1 = claims[("Q1", None)]
+    assert math.isclose(q1["delta"], 0.45) and math.isclose(q1["delta_sem"], math.hypot(0.05, 0.05)) and q1["holds"]
+    moe, ens = claims[("Q2", "mof_moe")], claims[("Q2", "mof_ensemble")]
+    assert moe["verdict"] == "not resolved" and moe["holds"] and not moe["beats"]
+    assert ens["verdict"] == "positive" and ens["holds"] and ens["beats"]
+    assert not claims[("Q3", "mof_moe+ortho_proj")]["holds"] and claims[("Q3", "mof_ensemble+ortho_proj")]["holds"]
+    assert claims[("ablation", "mof_moe+no_aux")]["verdict"] == "positive"
+    assert claims[("ablation", "mof_moe+canonical_left")]["verdict"] == "not resolved"
+    text = "\n".join(format_claims(list(claims.values())))
+    assert "**Q1**" in text and "+45.0 ± 7.1 points: **holds**" in text and "holds (within the errors)" in text
+    assert "the Gram-Schmidt projection hurts mof_moe: -5.0 ± 5.7 points: **does not hold**" in text
+    # a worse MoF than the oracle beyond 2 SE fails Q2
+    variants["mof_moe"].update(delta_to_oracle=-0.20, delta_to_oracle_sem=0.05)
+    worse = [c for c in paper_claims(variants, "dp_base", "dp_base_rel") if c.get("variant") == "mof_moe" and c["claim"] == "Q2"]
+    assert worse[0]["verdict"] == "negative" and not worse[0]["holds"]
+
+
 def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
     settings = ExperimentSettings(task="lift_tray", variants=("dp_base", "dp_left", "mof_moe"), seeds=(0, 1, 2),
                                   preset="tiny")
@@ -211,6 +247,9 @@ def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
     assert "| dp_left | 70.0 ± 5.8 | oracle | – | 3 |" in table and "| mof_moe | 80.0 ± 10.0 | +10.0 ± 11.5 | – | 2 |" in table
     assert "Worst frame: dp_base (-40.0 points" in table and "mof_moe:2" in table
     assert f"modulation amplitude {router['amplitude']:.4f}" in table
+    assert [c["claim"] for c in results["claims"]] == ["Q1", "Q2"]  # no mof_ensemble, no ablation ran
+    assert "- **Q1**, the action frame matters: oracle dp_left − worst dp_base: +40.0 ± 8.2 points: **holds**" in table
+    assert "- **Q2**, mof_moe matches or beats the oracle frame (dp_left): +10.0 ± 11.5 points: **holds (within the errors)**" in table
     assert (tmp_path / "results.md").read_text().strip() == table and os.path.getsize(tmp_path / "results.png") > 1000
 
 
