@@ -21,7 +21,7 @@ affine parameters may be fp32 or bf16 (the bf16 inference path stores them with 
 bf16 is the upper half of an fp32, widened in registers). The result agrees with the torch
 operators to ~1e-6 (tests: `tests/core/test_fused_norm.py`).
 
-Built like the linear kernels (`skinny_gemm.build_kernel`: compiled on first use, cached by
+Built like the linear kernels (`skinny_gemm.LazyKernel`: compiled on first use, cached by
 source, compiler and CPU). Without it (no compiler or AVX-512, autograd on, off the CPU, not
 fp32) `group_norm_mish` runs the torch operators (`group_norm_mish_torch`, the reference).
 """
@@ -29,8 +29,6 @@ fp32) `group_norm_mish` runs the torch operators (`group_norm_mish_torch`, the r
 from __future__ import annotations
 
 import ctypes
-import os
-import threading
 
 import torch
 import torch.nn.functional as F
@@ -132,31 +130,12 @@ int mof_group_norm_mish(const float* x, float* y, const void* gamma, const void*
 
 _ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_int, ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_int] + [ctypes.c_long] * 5 + [
     ctypes.c_float, ctypes.c_int]
-_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_load_error: str | None = None
-
-
-def _library() -> ctypes.CDLL | None:
-    global _lib, _load_error
-    if _lib is not None or _load_error is not None:
-        return _lib
-    with _lock:
-        if _lib is None and _load_error is None:
-            if os.environ.get("MOF_DISABLE_KERNEL"):
-                _load_error = "disabled by MOF_DISABLE_KERNEL"
-            else:
-                try:
-                    _lib = skinny_gemm.build_kernel(_SOURCE, "mof_group_norm_mish", _ARGTYPES)
-                except (RuntimeError, OSError) as exc:
-                    _load_error = str(exc)
-    return _lib
+_KERNEL = skinny_gemm.LazyKernel(_SOURCE, "mof_group_norm_mish", "avx512 kernel", _ARGTYPES)
 
 
 def kernel_available() -> tuple[bool, str]:
     """(True, "avx512 kernel") or (False, why not): what `group_norm_mish` runs without autograd."""
-    lib = _library()
-    return (True, "avx512 kernel") if lib is not None else (False, _load_error or "unknown")
+    return _KERNEL.available()
 
 
 def _check(x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor, film: torch.Tensor | None,
@@ -177,6 +156,11 @@ def group_norm_mish_torch(x: torch.Tensor, groups: int, weight: torch.Tensor, bi
     """Reference: the torch operators. x (E, B, T, C); weight, bias (E·C,) the experts'
     concatenated GroupNorm parameters; film (E, B, C·(2 if film_scale else 1)) or None."""
     _check(x, groups, weight, bias, film, film_scale)
+    return _torch_path(x, groups, weight, bias, eps, film, film_scale)
+
+
+def _torch_path(x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor, eps: float,
+                film: torch.Tensor | None, film_scale: bool) -> torch.Tensor:
     e, b, t, c = x.shape
     w, bb = weight.to(x.dtype), bias.to(x.dtype)
     # one group_norm over (B, E·C, T) with E·G groups: group e·G + g of sample b is expert e's group g
@@ -198,9 +182,9 @@ def group_norm_mish(x: torch.Tensor, groups: int, weight: torch.Tensor, bias: to
         and bias.dtype == weight.dtype and (film is None or film.dtype == torch.float32)
         and not (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (x, weight, bias, film)))
     )
-    lib = _library() if use_kernel else None
+    lib = _KERNEL.library() if use_kernel else None
     if lib is None:
-        return group_norm_mish_torch(x, groups, weight, bias, eps, film, film_scale)
+        return _torch_path(x, groups, weight, bias, eps, film, film_scale)  # checked above
     e, b, t, c = x.shape
     x = x.contiguous()
     weight, bias = weight.contiguous(), bias.contiguous()

@@ -160,11 +160,6 @@ int mof_batched_linear_bf16(const float* X, const uint16_t* W, const uint16_t* b
 """
 
 _FLAGS = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC"]
-_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_load_error: str | None = None
-_lib_bf16: ctypes.CDLL | None = None
-_load_error_bf16: str | None = None
 
 
 def _cpu_has_avx512() -> bool:
@@ -226,15 +221,10 @@ def kernel_cache_key(source: str, compiler_version: str, cpu: str | None = None)
 _LINEAR_ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_int]
 
 
-def build_kernel(source: str, symbol: str, argtypes: Sequence[type] | None = None, restype: type = ctypes.c_int) -> ctypes.CDLL:
+def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: Sequence[type] | None = None) -> ctypes.CDLL:
     """Compile `source` (C, AVX-512) into the kernel cache unless it is there, load it and type
-    `symbol` (default: the linear kernels' signature). Raises RuntimeError without a compiler or
-    AVX-512, or when the compilation fails."""
-    return _build(source, symbol, argtypes, restype)
-
-
-def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: Sequence[type] | None = None,
-           restype: type = ctypes.c_int) -> ctypes.CDLL:
+    `symbol` (``argtypes``, default the linear kernels' signature; an int result). Raises
+    RuntimeError without a compiler or AVX-512, or when the compilation fails."""
     cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if cc is None:
         raise RuntimeError("no C compiler (cc / gcc) on PATH")
@@ -255,52 +245,53 @@ def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: 
     lib = ctypes.CDLL(str(target))
     fn = getattr(lib, symbol)
     fn.argtypes = _LINEAR_ARGTYPES if argtypes is None else list(argtypes)
-    fn.restype = restype
+    fn.restype = ctypes.c_int
     return lib
 
 
-def _library() -> ctypes.CDLL | None:
-    global _lib, _load_error
-    if _lib is not None or _load_error is not None:
-        return _lib
-    with _lock:
-        if _lib is None and _load_error is None:
-            if os.environ.get("MOF_DISABLE_KERNEL"):
-                _load_error = "disabled by MOF_DISABLE_KERNEL"
-            else:
-                try:
-                    _lib = _build()
-                except (RuntimeError, OSError) as exc:
-                    _load_error = str(exc)
-    return _lib
+class LazyKernel:
+    """A C kernel built (`_build`) and loaded on first use, once per process (thread-safe).
+    ``MOF_DISABLE_KERNEL`` or a failed build leaves it unavailable, with the reason kept: callers
+    then run their torch path. ``argtypes`` default to the linear kernels' signature."""
+
+    def __init__(self, source: str, symbol: str, label: str, argtypes: Sequence[type] | None = None) -> None:
+        self.source, self.symbol, self.label, self.argtypes = source, symbol, label, argtypes
+        self._lock = threading.Lock()
+        self._lib: ctypes.CDLL | None = None
+        self._error: str | None = None
+
+    def library(self) -> ctypes.CDLL | None:
+        """The loaded library, or None when the kernel cannot run here."""
+        if self._lib is not None or self._error is not None:
+            return self._lib
+        with self._lock:
+            if self._lib is None and self._error is None:
+                if os.environ.get("MOF_DISABLE_KERNEL"):
+                    self._error = "disabled by MOF_DISABLE_KERNEL"
+                else:
+                    try:
+                        self._lib = _build(self.source, self.symbol, self.argtypes)
+                    except (RuntimeError, OSError) as exc:
+                        self._error = str(exc)
+        return self._lib
+
+    def available(self) -> tuple[bool, str]:
+        """(True, its label) or (False, why not)."""
+        return (True, self.label) if self.library() is not None else (False, self._error or "unknown")
 
 
-def _library_bf16() -> ctypes.CDLL | None:
-    global _lib_bf16, _load_error_bf16
-    if _lib_bf16 is not None or _load_error_bf16 is not None:
-        return _lib_bf16
-    with _lock:
-        if _lib_bf16 is None and _load_error_bf16 is None:
-            if os.environ.get("MOF_DISABLE_KERNEL"):
-                _load_error_bf16 = "disabled by MOF_DISABLE_KERNEL"
-            else:
-                try:
-                    _lib_bf16 = _build(_SOURCE_BF16, "mof_batched_linear_bf16")
-                except (RuntimeError, OSError) as exc:
-                    _load_error_bf16 = str(exc)
-    return _lib_bf16
+_LINEAR = LazyKernel(_SOURCE, "mof_batched_linear", "avx512 kernel")
+_LINEAR_BF16 = LazyKernel(_SOURCE_BF16, "mof_batched_linear_bf16", "avx512 bf16-weight kernel")
 
 
 def kernel_available_bf16() -> tuple[bool, str]:
     """(True, "avx512 bf16-weight kernel") or (False, why not): what `batched_linear` runs for bf16 weights."""
-    lib = _library_bf16()
-    return (True, "avx512 bf16-weight kernel") if lib is not None else (False, _load_error_bf16 or "unknown")
+    return _LINEAR_BF16.available()
 
 
 def kernel_available() -> tuple[bool, str]:
     """(True, "avx512 kernel") or (False, why not): what `batched_linear` runs without autograd."""
-    lib = _library()
-    return (True, "avx512 kernel") if lib is not None else (False, _load_error or "unknown")
+    return _LINEAR.available()
 
 
 def batched_linear_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -327,7 +318,7 @@ def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
         n <= MAX_ROWS and k >= MIN_REDUCTION and x.device.type == "cpu" and x.dtype == torch.float32 and weight.dtype == torch.float32
         and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
     )
-    lib = _library() if use_kernel else None
+    lib = _LINEAR.library() if use_kernel else None
     if lib is None:
         return batched_linear_torch(x, weight, bias)
     x = x.contiguous()
@@ -355,7 +346,7 @@ def _batched_linear_bf16(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
         n <= MAX_ROWS_BF16 and k >= MIN_REDUCTION and x.device.type == "cpu"
         and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
     )
-    lib = _library_bf16() if use_kernel else None
+    lib = _LINEAR_BF16.library() if use_kernel else None
     if lib is None:
         return batched_linear_bf16_torch(x, weight, bias)
     xf = x.to(torch.float32).contiguous()
