@@ -462,6 +462,19 @@ def ablation_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, dict[s
     return deltas
 
 
+def annotate_comparisons(variants: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Write `oracle_comparison`'s ``delta_to_oracle[_sem]`` and `ablation_comparison`'s
+    ``ablation_of`` / ``delta_to_base[_sem]`` into each variant (in place, what `paper_claims`
+    reads); returns the oracle comparison."""
+    comparison = oracle_comparison(variants)
+    for name, d in comparison["delta_to_oracle"].items():
+        variants[name]["delta_to_oracle"], variants[name]["delta_to_oracle_sem"] = d["delta"], d["delta_sem"]
+    for name, d in ablation_comparison(variants).items():
+        variants[name]["ablation_of"] = d["base"]
+        variants[name]["delta_to_base"], variants[name]["delta_to_base_sem"] = d["delta"], d["delta_sem"]
+    return comparison
+
+
 #: A difference counts as measured when it is more than this many standard errors from zero
 #: (≈ 95 % two-sided for a normal estimate); otherwise the claim is "not resolved".
 CLAIM_SE = 2.0
@@ -476,18 +489,18 @@ PAPER_FIGURES = {
 
 
 def _verdict(delta: float, sem: float) -> str:
-    """"positive" / "negative" when |Δ| > CLAIM_SE · SE (an SE of 0 with Δ ≠ 0 counts), else "not resolved"."""
-    if delta > CLAIM_SE * sem and delta > 0:
+    """"positive" / "negative" when |Δ| > CLAIM_SE · SE (SE ≥ 0; an SE of 0 with Δ ≠ 0 counts),
+    else "not resolved"."""
+    if delta > CLAIM_SE * sem:
         return "positive"
-    if delta < -CLAIM_SE * sem and delta < 0:
+    if delta < -CLAIM_SE * sem:
         return "negative"
     return "not resolved"
 
 
 def paper_claims(variants: dict[str, dict[str, Any]], oracle: str | None, worst: str | None) -> list[dict[str, Any]]:
-    """The paper's claims checked on the merged variants (after `oracle_comparison` and
-    `ablation_comparison` filled ``delta_to_oracle`` / ``delta_to_base``; fractions, 0.05 = 5
-    points), each with Δ ± SE, a verdict by the `CLAIM_SE` rule and the paper's figure:
+    """The paper's claims checked on the merged variants (after `annotate_comparisons` filled
+    ``delta_to_oracle`` / ``delta_to_base``; fractions, 0.05 = 5 points), each with Δ ± SE, a verdict by the `CLAIM_SE` rule and the paper's figure:
 
     * Q1, the action frame matters: oracle − worst single-frame DP > 0;
     * Q2, MoF-MoE and MoF-Ensemble match or beat the oracle: Δ to the oracle not negative
@@ -569,12 +582,7 @@ def merge(out: str | Path) -> dict[str, Any]:
                           "per_seed": {s: c["success_rate"] for s, c in per_seed.items()},
                           "train_s": sum(c["train_s"] for c in per_seed.values()),
                           "eval_s": sum(c["eval_s"] for c in per_seed.values())}
-    comparison = oracle_comparison(variants)
-    for name, d in comparison["delta_to_oracle"].items():
-        variants[name]["delta_to_oracle"], variants[name]["delta_to_oracle_sem"] = d["delta"], d["delta_sem"]
-    for name, d in ablation_comparison(variants).items():
-        variants[name]["ablation_of"] = d["base"]
-        variants[name]["delta_to_base"], variants[name]["delta_to_base_sem"] = d["delta"], d["delta_sem"]
+    comparison = annotate_comparisons(variants)
     results = {"settings": settings.to_dict(), "eval_seeds": [settings.eval_seeds()[0], settings.eval_seeds()[-1]],
                "variants": variants, "oracle_frame": comparison["oracle"], "worst_frame": comparison["worst"],
                "worst_minus_oracle": comparison["worst_minus_oracle"],

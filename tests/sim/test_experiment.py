@@ -24,6 +24,7 @@ from mof_core.experiments.closed_loop import (
     SETTINGS_FILE,
     ExperimentSettings,
     ablation_comparison,
+    annotate_comparisons,
     cell_dir,
     format_claims,
     format_table,
@@ -176,12 +177,7 @@ def test_the_papers_claims_are_judged_by_their_standard_errors() -> None:
         "mof_moe+ortho_proj": (0.70, 0.04),  # −5 ± 5.7: not resolved, so Q3 does not hold for MoE
         "mof_ensemble+ortho_proj": (0.0, 0.0),  # −95 ± 2: holds
         "mof_moe+no_aux": (0.90, 0.01), "mof_moe+canonical_left": (0.74, 0.04)}.items()}
-    comparison = oracle_comparison(variants)
-    for name, d in comparison["delta_to_oracle"].items():
-        variants[name]["delta_to_oracle"], variants[name]["delta_to_oracle_sem"] = d["delta"], d["delta_sem"]
-    for name, d in ablation_comparison(variants).items():
-        variants[name]["ablation_of"] = d["base"]
-        variants[name]["delta_to_base"], variants[name]["delta_to_base_sem"] = d["delta"], d["delta_sem"]
+    comparison = annotate_comparisons(variants)
     claims = {(c["claim"], c.get("variant")): c for c in paper_claims(variants, comparison["oracle"], comparison["worst"])}
     q1 = claims[("Q1", None)]
     assert math.isclose(q1["delta"], 0.45) and math.isclose(q1["delta_sem"], math.hypot(0.05, 0.05)) and q1["holds"]
