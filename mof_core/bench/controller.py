@@ -329,14 +329,16 @@ def run(args: argparse.Namespace) -> int:
                 args.cycles, args.warmup, args.replan_period, args.radius, args.period, not args.json,
                 pause_every=20 if realtime else 0, collector=args.gc, keep_samples=True,
             ))  # fmt: skip
+        samples = [cast(np.ndarray, r.pop("cycle_samples_s")) for r in runs]
+        # the cycles are the same in every run: what is slow in all of them is the code's own
+        # cost; what is slow in one run only is the machine's
+        fastest = np.min(samples, axis=0)
         if not args.no_reference:
             # as long as the code's own cycle: the median of the per-cycle minima over the runs
-            fastest = np.min([cast(np.ndarray, r["cycle_samples_s"]) for r in runs], axis=0)
             reference = reference_workload(float(np.median(fastest)), args.cycles, args.warmup)
     finally:
         if realtime:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    samples = [cast(np.ndarray, r.pop("cycle_samples_s")) for r in runs]
     # the first run keeps the established fields; every run's figures and the tail come after
     result = runs[0]
     result["repeats"] = args.repeats
@@ -349,12 +351,8 @@ def run(args: argparse.Namespace) -> int:
         cast(dict[str, float], r["cycle"])["p99_us"] <= BUDGET_P99_S * 1e6 and tail_ratio(x) <= 2.0 for r, x in zip(runs, samples)
     ))  # fmt: skip
     if len(samples) > 1:
-        # the cycles are the same in every run: what is slow in all of them is the code's own
-        # cost; what is slow in one run only is the machine's
-        stacked = np.stack(samples)
-        fastest = stacked.min(axis=0)
         result["cycle_min_over_repeats"] = _stats(fastest) | {"p99_over_median": tail_ratio(fastest)}
-        r = np.corrcoef(stacked)
+        r = np.corrcoef(np.stack(samples))
         result["repeat_correlation"] = round(float(r[np.triu_indices(len(samples), 1)].mean()), 3)
     if reference is not None:
         ref, units = reference
