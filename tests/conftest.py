@@ -41,4 +41,7 @@ def ros_env(ros_domain_id: int) -> dict[str, str]:
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = str(ros_domain_id)
     env["PYTHONUNBUFFERED"] = "1"
+    # a node that dies of a signal (one policy_node SIGSEGV after SIGINT in one CI run, not seen
+    # again in 30 reruns) prints every thread's Python stack into its log, which the tests show
+    env["PYTHONFAULTHANDLER"] = "1"
     return env

@@ -31,6 +31,9 @@ parameter's ``.data`` to its view (``S[e]``, a row slice of a concatenation, or 
 for the transposed convolution, stored as (E, O, 4, C)). The per-expert modules, the optimizer,
 ``state_dict`` / ``load_state_dict`` and checkpoints keep working on the same memory (in-place
 updates are seen by both); a later build finds the views already in place and copies nothing.
+On the CPU a stacked tensor of 4 MiB or more is allocated in transparent huge pages
+(`mof_core.models.huge_pages`): the products stream it every step, and 2 MiB pages read it
+~10 % faster (paper config, 1 thread: the kernel products of a bf16 chunk 886 → 787 ms).
 Anything that replaces a parameter's storage (``.to(device)``, ``load_state_dict(assign=True)``)
 changes its address, which the cache key notices: the next build stacks again. With gradients
 enabled the stacked tensors are ``torch.stack`` of the parameters (differentiable, a fresh copy
@@ -57,6 +60,7 @@ from torch import nn
 
 from mof_core.models.dit import DiTBlock, DiTDenoiser
 from mof_core.models.fused_norm import group_norm_mish
+from mof_core.models.huge_pages import empty_huge_pages
 from mof_core.models.skinny_gemm import batched_linear
 from mof_core.models.unet1d import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
 
@@ -175,7 +179,10 @@ class _Source:
         """Allocate the stacked tensor, copy the parameters in, rebind them to its views."""
         p0 = per_expert[0][0]
         shape, sizes = self._layout(per_expert, perm)
-        stacked = torch.empty(shape, dtype=self.dtype or p0.dtype, device=self.device if p0.is_meta else p0.device)
+        device = self.device if p0.is_meta else p0.device
+        dtype = self.dtype or p0.dtype
+        # on the CPU in huge pages: the skinny products stream these weights every step (huge_pages)
+        stacked = empty_huge_pages(shape, dtype) if device.type == "cpu" else torch.empty(shape, dtype=dtype, device=device)
         inv = _inverse(perm)
         for e, ps in enumerate(per_expert):
             off = 0

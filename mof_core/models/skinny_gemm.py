@@ -10,7 +10,10 @@ The sum order differs from MKL's, so results agree to float round-off (tests: 1e
 
 bf16 weights (the bf16 inference path) go through a second kernel of the same shape, built from
 its own source: each bf16 W row is streamed (half the bytes) and widened to fp32 in registers,
-X stays fp32, so every product is exact and accumulates in fp32. Outside the size range
+X stays fp32, so every product is exact and accumulates in fp32. The widening is two unpacks
+against zero per 64-byte load, which leave the elements in an interleaved order; X is permuted
+to that order once per call instead (1-thread paper config, the kernel's products of a chunk
+interleaved with the shift-based widening in one process: 0.97× the time, median of 5 runs). Outside the size range
 ``torch.baddbmm`` in bf16 runs instead (X rounded to bf16; `kernel_available_bf16()`).
 
 The C source is compiled on first use with the system C compiler (``cc -O3 -march=native
@@ -108,36 +111,78 @@ _SOURCE_BF16 = r"""
 #include <immintrin.h>
 #include <stddef.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 static inline float bf16_to_float(uint16_t v) { uint32_t u = (uint32_t)v << 16; float f; memcpy(&f, &u, 4); return f; }
 /* 16 bf16 → 16 fp32: the bf16 bits are the upper half of the fp32 ones */
 static inline __m512 widen16(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
 
-/* out[i*4 + j] = <w row i (bf16), x row j (fp32)> for ro <= 4 rows of w and rn <= 4 rows of x. */
-static inline void block4x4_bf16(const uint16_t* w, const float* x, long K, int ro, int rn, float* out) {
+/* out[i*4 + j] = <w row i (bf16), x row j (fp32)> for ro <= 4 rows of w and rn <= 4 rows of x.
+   Each full 32-element chunk of a W row is one 64-byte load widened by two unpacks against zero
+   (the bf16 bits land in the upper half of each 32-bit lane, in the order
+   0-3 8-11 16-19 24-27 | 4-7 12-15 20-23 28-31); xp holds X permuted to that order chunk by chunk
+   (`permute_x`), so the sums are the same products. The last K mod 32 elements are in X's order. */
+static inline void block4x4_bf16(const uint16_t* w, const float* xp, long K, int ro, int rn, float* out) {
     __m512 acc[4][4];
+    const __m512i zero = _mm512_setzero_si512();
     for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_setzero_ps();
     long k = 0;
+    for (; k + 32 <= K; k += 32) {
+        __m512 xlo[4], xhi[4];
+        for (int j = 0; j < 4; j++) {
+            xlo[j] = j < rn ? _mm512_loadu_ps(xp + j * K + k) : _mm512_setzero_ps();
+            xhi[j] = j < rn ? _mm512_loadu_ps(xp + j * K + k + 16) : _mm512_setzero_ps();
+        }
+        for (int i = 0; i < 4; i++) {
+            __m512i v = i < ro ? _mm512_loadu_si512((const void*)(w + i * K + k)) : zero;
+            __m512 lo = _mm512_castsi512_ps(_mm512_unpacklo_epi16(zero, v));
+            __m512 hi = _mm512_castsi512_ps(_mm512_unpackhi_epi16(zero, v));
+            for (int j = 0; j < 4; j++) acc[i][j] = _mm512_fmadd_ps(hi, xhi[j], _mm512_fmadd_ps(lo, xlo[j], acc[i][j]));
+        }
+    }
     for (; k + 16 <= K; k += 16) {
         __m512 xv[4], wv[4];
-        for (int j = 0; j < 4; j++) xv[j] = j < rn ? _mm512_loadu_ps(x + j * K + k) : _mm512_setzero_ps();
+        for (int j = 0; j < 4; j++) xv[j] = j < rn ? _mm512_loadu_ps(xp + j * K + k) : _mm512_setzero_ps();
         for (int i = 0; i < 4; i++) wv[i] = i < ro ? widen16(_mm256_loadu_si256((const __m256i*)(w + i * K + k))) : _mm512_setzero_ps();
         for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_fmadd_ps(wv[i], xv[j], acc[i][j]);
     }
     if (k < K) {
         __mmask16 m = (__mmask16)((1u << (K - k)) - 1u);
         __m512 xv[4], wv[4];
-        for (int j = 0; j < 4; j++) xv[j] = j < rn ? _mm512_maskz_loadu_ps(m, x + j * K + k) : _mm512_setzero_ps();
+        for (int j = 0; j < 4; j++) xv[j] = j < rn ? _mm512_maskz_loadu_ps(m, xp + j * K + k) : _mm512_setzero_ps();
         for (int i = 0; i < 4; i++) wv[i] = i < ro ? widen16(_mm256_maskz_loadu_epi16(m, w + i * K + k)) : _mm512_setzero_ps();
         for (int i = 0; i < 4; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm512_fmadd_ps(wv[i], xv[j], acc[i][j]);
     }
     for (int i = 0; i < ro; i++) for (int j = 0; j < rn; j++) out[i * 4 + j] = _mm512_reduce_add_ps(acc[i][j]);
 }
 
+/* rows (length K) of X into the chunk order block4x4_bf16 reads (two two-source permutes per
+   32 elements); the tail (K mod 32) is copied */
+static void permute_x(const float* x, float* xp, long rows, long K) {
+    /* source index of each output lane: lo takes 0-3 8-11 16-19 24-27, hi 4-7 12-15 20-23 28-31
+       (indices ≥ 16 select from the second register, elements 16-31) */
+    const __m512i lo_idx = _mm512_setr_epi32(0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27);
+    const __m512i hi_idx = _mm512_setr_epi32(4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28, 29, 30, 31);
+    for (long r = 0; r < rows; r++) {
+        const float* s = x + r * K;
+        float* d = xp + r * K;
+        long k = 0;
+        for (; k + 32 <= K; k += 32) {
+            __m512 a = _mm512_loadu_ps(s + k), b = _mm512_loadu_ps(s + k + 16);
+            _mm512_storeu_ps(d + k, _mm512_permutex2var_ps(a, lo_idx, b));
+            _mm512_storeu_ps(d + k + 16, _mm512_permutex2var_ps(a, hi_idx, b));
+        }
+        for (; k < K; k++) d[k] = s[k];
+    }
+}
+
 int mof_batched_linear_bf16(const float* X, const uint16_t* W, const uint16_t* bias, float* Y,
                             long E, long N, long O, long K, int nthreads) {
     long ob = (O + 3) / 4;
+    float* xp = (float*)malloc(sizeof(float) * (size_t)(E * N * K));
+    if (!xp) return 1;
+    permute_x(X, xp, E * N, K);
     #pragma omp parallel for collapse(2) schedule(dynamic, 8) num_threads(nthreads)
     for (long e = 0; e < E; e++) {
         for (long b = 0; b < ob; b++) {
@@ -147,7 +192,7 @@ int mof_batched_linear_bf16(const float* X, const uint16_t* W, const uint16_t* b
             for (long n0 = 0; n0 < N; n0 += 4) {
                 int rn = (int)(N - n0 < 4 ? N - n0 : 4);
                 float out[16];
-                block4x4_bf16(w, X + (e * N + n0) * K, K, ro, rn, out);
+                block4x4_bf16(w, xp + (e * N + n0) * K, K, ro, rn, out);
                 for (int j = 0; j < rn; j++) {
                     float* y = Y + (e * N + n0 + j) * O + o0;
                     for (int i = 0; i < ro; i++) y[i] = out[i * 4 + j] + (bias ? bf16_to_float(bias[e * O + o0 + i]) : 0.0f);
@@ -155,6 +200,7 @@ int mof_batched_linear_bf16(const float* X, const uint16_t* W, const uint16_t* b
             }
         }
     }
+    free(xp);
     return 0;
 }
 """
@@ -354,6 +400,7 @@ def _batched_linear_bf16(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
     if bias is not None:
         bias = bias.to(torch.bfloat16).contiguous()
     y = torch.empty((e, n, weight.shape[1]), dtype=torch.float32)
-    lib.mof_batched_linear_bf16(xf.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
-                                e, n, weight.shape[1], k, torch.get_num_threads())
+    if lib.mof_batched_linear_bf16(xf.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
+                                   e, n, weight.shape[1], k, torch.get_num_threads()) != 0:
+        raise MemoryError(f"batched_linear (bf16 kernel): no memory for the permuted input ({e}×{n}×{k} fp32)")
     return y
