@@ -6,6 +6,7 @@
                    [--latency 0.25] [--episode-time S] [--workers W] [--json] [--no-progress]
     mof experiment … --only VARIANT:SEED [VARIANT:SEED …]     one cell (a cluster job), no merge
     mof experiment --merge --out DIR [--json]                   combine the finished cells
+    mof experiment --merge --out DIR --page docs/experiments.md  … and write DIR's block of the page
 
 Every variant × seed (a cell) trains on the same demonstrations (``OUT/demos``, made once by
 ``mof demos``, or ``--data``) with the same steps and hyperparameters (``scripts/main-job``'s:
@@ -32,6 +33,7 @@ from mof_core.experiments.closed_loop import (
     parse_cell,
     run_experiment,
 )
+from mof_core.experiments.page import write_page
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,14 +63,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="processes: cells in parallel (default 1)")
     parser.add_argument("--only", nargs="+", metavar="VARIANT:SEED", help="run only these cells; merge later")
     parser.add_argument("--merge", action="store_true", help="only combine the finished cells of --out")
+    parser.add_argument("--page", metavar="PAGE",
+                        help="with --merge: write this experiment's generated block into the Markdown page "
+                             "PAGE (docs/experiments.md), its plots into PAGE's img/; the rest of PAGE is kept")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
+        if args.page and not args.merge:
+            raise ValueError("--page goes with --merge (the page shows merged results)")
         if args.merge:
             results = merge(args.out)
+            if args.page:
+                write_page(args.page, results, args.out)
         else:
             if args.task is None or not args.variants:
                 raise ValueError("give --task and --variants (or --merge to combine the finished cells)")

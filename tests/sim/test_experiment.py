@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,7 @@ from mof_core.experiments.closed_loop import (
     paper_claims,
     parse_cell,
 )
+from mof_core.experiments.page import begin_marker, end_marker
 from sim_bridge.tasks import EVAL_SEEDS
 
 TINY = ["--preset", "tiny", "--set", "policy.horizon=8", "--set", "policy.n_action_steps=4",
@@ -133,6 +135,34 @@ def test_experiment_writes_results_table_chart_and_resumes(tmp_path: Path, capsy
     assert "settings differ" in capsys.readouterr().err
     assert (out / SETTINGS_FILE).read_text() == settings_before
     assert main(["experiment", "--merge", "--out", str(tmp_path / "nothing")]) == 2
+    capsys.readouterr()
+
+    # the results page: the command writes its block (table, claims, command, plots) and keeps the rest
+    page = tmp_path / "docs" / "experiments.md"
+    page.parent.mkdir()
+    page.write_text("# Results\n\nA reading of the numbers, by hand.\n")
+    assert main(["experiment", "--merge", "--out", str(out), "--page", str(page)]) == 0
+    merged = json.loads((out / "results.json").read_text())
+    text = page.read_text()
+    assert text.startswith("# Results\n\nA reading of the numbers, by hand.\n\n" + begin_marker("lift_tray"))
+    block = text[text.index(begin_marker("lift_tray")) : text.index(end_marker("lift_tray"))]
+    assert format_table(merged) in block
+    command = block.split("```bash\n", 1)[1].split("\n```", 1)[0]
+    argv = shlex.split(command)
+    assert argv[:4] == ["mof", "experiment", "--task", "lift_tray"]
+    assert argv[argv.index("--variants") + 1 : argv.index("--seeds")] == VARIANTS
+    for flag, value in (("--steps", "6"), ("--last-k", "2"), ("--episodes", "2"), ("--preset", "tiny"),
+                        ("--episode-time", "1.0"), ("--demo-episodes", "2"), ("--out", str(out))):
+        assert argv[argv.index(flag) + 1] == value, flag
+    assert [argv[i + 1] for i, a in enumerate(argv) if a == "--set"] == TINY[3::2]  # ours, not the main job's
+    assert "Guard latches (of 4 episodes, per seed): mof_ensemble " in block
+    assert (page.parent / "img" / "experiment_lift_tray.png").read_bytes() == (out / "results.png").read_bytes()
+    # again, with the block edited and text after it: the block is replaced, the text kept
+    page.write_text(text.replace(end_marker("lift_tray"), "a stale line\n" + end_marker("lift_tray")) + "\nAfter.\n")
+    assert main(["experiment", "--merge", "--out", str(out), "--page", str(page)]) == 0
+    assert page.read_text() == text + "\nAfter.\n"
+    assert main(["experiment", "--out", str(out), "--page", str(page)]) == 2  # --page needs --merge
+    assert "--page goes with --merge" in capsys.readouterr().err
 
 
 def test_oracle_is_the_best_single_frame_dp_and_deltas_carry_both_errors() -> None:
