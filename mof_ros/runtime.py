@@ -1,8 +1,10 @@
 """Process entry helpers shared by every node executable.
 
-Jazzy raises `rclpy.executors.ExternalShutdownException` from `spin` when the context is shut
-down by a signal handler (Ctrl-C / SIGINT, SIGTERM); a node's `main()` must treat that, and
-`KeyboardInterrupt`, as a clean stop: destroy the node, shut the context down once, exit 0.
+Jazzy's signal handler shuts the context down on Ctrl-C / SIGINT and SIGTERM, then calls the
+Python handler it found; `spin` returns (or raises `rclpy.executors.ExternalShutdownException`)
+and a node's `main()` treats that as a clean stop: destroy the node, shut the context down once,
+exit 0. `run_node` installs a SIGINT handler that only records the signal, so no
+`KeyboardInterrupt` lands in the middle of a callback or of the cleanup.
 A node started by a supervisor with a watchdog pipe (`mof_ros.processes.watch_parent`) sends
 itself SIGTERM when the supervisor dies (the kernel's death signal is SIGTERM too), and so takes
 the same clean stop; a supervised node stopped by SIGTERM then exits at once, without the
@@ -46,6 +48,12 @@ def run_node(
     terminated = threading.Event()
     if watch is not None:  # before rclpy.init: rclpy's SIGTERM handler (the clean stop) calls the one it finds
         signal.signal(signal.SIGTERM, lambda _signum, _frame: terminated.set())
+    # SIGINT the same way: rclpy's handler shuts the context down and then calls this one, which
+    # only records it, so spin returns at the top of its loop. Python's default handler instead
+    # raised KeyboardInterrupt in the main thread at whatever bytecode it was running, inside a
+    # callback or rclpy's executor, and a stop should not cut a callback or the cleanup in half.
+    interrupted = threading.Event()
+    signal.signal(signal.SIGINT, lambda _signum, _frame: interrupted.set())
     try:  # a missing or malformed --params-file: one line, not rcl's RCLError traceback
         check_params_files(argv)
         rclpy.init(args=argv)
@@ -61,7 +69,7 @@ def run_node(
     try:
         node = make_node()
         # a signal came while the node was being built (or a SIGTERM before rclpy's handler was in place)
-        if not rclpy.ok() or terminated.is_set():
+        if not rclpy.ok() or terminated.is_set() or interrupted.is_set():
             raise ExternalShutdownException()
         # one thread for every node (controller_node's module doc says why not rclpy's multi-threaded one)
         executor = SingleThreadedExecutor()
