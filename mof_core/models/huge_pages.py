@@ -13,7 +13,9 @@ CPU allocator does not ask, so `empty_huge_pages` maps the storage itself (an an
 ``mmap``, which Linux places on a 2 MiB boundary when it is that large), advises
 ``MADV_HUGEPAGE`` and hands the mapping to torch (``torch.frombuffer``; the tensor keeps the
 mapping alive). The storage is exactly the tensor's bytes: nothing is over-allocated, so
-`mof_core.policy.inference.weights_bytes` still counts the weights. Where the advice is refused
+`mof_core.policy.inference.weights_bytes` still counts the weights. With THP's ``defrag`` at
+``madvise`` (the usual default) the first touch may compact memory to find free 2 MiB pages: a
+one-off cost at load time, never in the sampling loop. Where the advice is refused
 or unknown (another OS, THP ``never``) the mapping is ordinary memory; ``MOF_DISABLE_HUGE_PAGES=1``
 falls back to ``torch.empty`` (for side-by-side timings).
 """
