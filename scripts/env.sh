@@ -28,9 +28,14 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$_mof_root/config/fastdds_localhost.xml}"
 export FASTDDS_DEFAULT_PROFILES_FILE="${FASTDDS_DEFAULT_PROFILES_FILE:-$FASTRTPS_DEFAULT_PROFILES_FILE}"
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-42}"
-# torch's OpenMP threads spin-wait by default; on a loaded 2-core machine that made a training
-# step 5-28x slower (measured): sleep instead.
-export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
+# torch's OpenMP threads: GOMP's default spins ~300000 times before a waiting thread sleeps, which
+# on a loaded 2-core machine made a 2-thread training step 2x slower (5-28x in an earlier
+# measurement); sleeping at once (OMP_WAIT_POLICY=PASSIVE, this file's setting until stop 18) makes
+# every parallel region wake a sleeping thread instead, 30 % of a 2-thread bf16 policy chunk. A
+# short spin (3000, microseconds) catches a chunk's back-to-back regions and wastes next to
+# nothing: training under load as fast as PASSIVE, the chunk within 10-25 % of the default's
+# (docs/policy.md). An OMP_WAIT_POLICY or GOMP_SPINCOUNT set already wins.
+if [ -z "${OMP_WAIT_POLICY+x}" ]; then export GOMP_SPINCOUNT="${GOMP_SPINCOUNT:-3000}"; fi
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
 export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-$MUJOCO_GL}"
 export MOF_ROOT="$_mof_root"

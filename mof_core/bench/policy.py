@@ -32,8 +32,10 @@ interpreter, torch and diffusers: ~0.3 GB before any weight).
 Threads: ``torch.set_num_threads(--threads)`` (2 by default, the CI machine), inference mode.
 The machine is shared: run it when it is quiet, and read the p90 next to the median. On a
 loaded machine OpenMP's default spin-waiting makes every multi-threaded figure erratic (a
-descheduled thread stalls each parallel region); ``OMP_WAIT_POLICY=PASSIVE`` (set before the
-process starts) gives stable figures there. The report records the load and the policy.
+descheduled thread stalls each parallel region); ``OMP_WAIT_POLICY=PASSIVE`` is steady but pays a
+thread wake-up per parallel region; `scripts/env.sh`'s short spin (``GOMP_SPINCOUNT=3000``) is
+both steady and close to the default's speed. The report records the load, the policy and the
+spin count.
 """
 
 from __future__ import annotations
@@ -336,8 +338,9 @@ def run(args: argparse.Namespace) -> int:
         # 1-minute load average before and after: other processes on a shared machine inflate
         # every figure (the per-operator overhead of the loop most)
         "load_average_before": round(os.getloadavg()[0], 2),
-        # OpenMP threads spin while waiting by default; on a loaded machine PASSIVE is far faster
+        # how long idle OpenMP threads spin before they sleep: the 2-thread figures depend on it
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(default)"),
+        "gomp_spincount": os.environ.get("GOMP_SPINCOUNT", "(default)"),
     }
     for name in names:
         report["configs"][name] = bench_config(name, args.repeats, args.warmup, args.batch, args.seed, not args.no_dp, dtypes,
