@@ -430,6 +430,13 @@ def run_experiment(settings: ExperimentSettings, out: str | Path, workers: int =
 # Merge, oracle frame, table and chart
 
 
+def comparison_sem(variant: dict[str, Any]) -> float:
+    """The standard error a comparison carries for this variant's success: the SE over its
+    training seeds; with one seed, where no spread is measured (its SE over seeds is 0), the
+    binomial SE of its pooled episodes (``binomial_sem``, set by `merge`)."""
+    return float(variant.get("binomial_sem", variant["success_rate_sem"]))
+
+
 def oracle_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """The oracle and worst frame among the single-frame DP variants present (by mean success,
     the first in order on a tie) and, for every variant, Δ to the oracle ± its SE (points are
@@ -439,10 +446,10 @@ def oracle_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, Any]:
         return {"oracle": None, "worst": None, "worst_minus_oracle": None, "delta_to_oracle": {}}
     oracle = max(dp, key=lambda n: variants[n]["success_rate"])  # max/min keep the first of equals
     worst = min(dp, key=lambda n: variants[n]["success_rate"])
-    o, o_se = variants[oracle]["success_rate"], variants[oracle]["success_rate_sem"]
+    o, o_se = variants[oracle]["success_rate"], comparison_sem(variants[oracle])
     deltas = {}
     for name, v in variants.items():
-        se = 0.0 if name == oracle else math.hypot(v["success_rate_sem"], o_se)
+        se = 0.0 if name == oracle else math.hypot(comparison_sem(v), o_se)
         deltas[name] = {"delta": v["success_rate"] - o, "delta_sem": se}
     return {"oracle": oracle, "worst": worst, "worst_minus_oracle": variants[worst]["success_rate"] - o,
             "delta_to_oracle": deltas}
@@ -458,7 +465,7 @@ def ablation_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, dict[s
         if plus and base in variants:
             b = variants[base]
             deltas[name] = {"base": base, "delta": v["success_rate"] - b["success_rate"],
-                            "delta_sem": math.hypot(v["success_rate_sem"], b["success_rate_sem"])}
+                            "delta_sem": math.hypot(comparison_sem(v), comparison_sem(b))}
     return deltas
 
 
@@ -512,7 +519,7 @@ def paper_claims(variants: dict[str, dict[str, Any]], oracle: str | None, worst:
     claims: list[dict[str, Any]] = []
     if oracle is not None and worst is not None and worst != oracle:
         o, w = variants[oracle], variants[worst]
-        delta, sem = o["success_rate"] - w["success_rate"], math.hypot(o["success_rate_sem"], w["success_rate_sem"])
+        delta, sem = o["success_rate"] - w["success_rate"], math.hypot(comparison_sem(o), comparison_sem(w))
         verdict = _verdict(delta, sem)
         claims.append({"claim": "Q1", "what": f"the action frame matters: oracle {oracle} − worst {worst}",
                        "delta": delta, "delta_sem": sem, "verdict": verdict,
@@ -549,7 +556,8 @@ def format_claims(claims: list[dict[str, Any]]) -> list[str]:
         if c["claim"] == "ablation":
             head = f"- {c['what']}: {figure}, {c['verdict']}"
         else:
-            state = "holds" if c["holds"] else "does not hold"
+            # a difference inside the errors neither shows the claim nor refutes it
+            state = "holds" if c["holds"] else "not resolved" if c["verdict"] == "not resolved" else "does not hold"
             if c["claim"] == "Q2" and c["holds"]:
                 state = "holds (beats it)" if c.get("beats") else "holds (within the errors)"
             head = f"- **{c['claim']}**, {c['what']}: {figure}: **{state}**"
@@ -582,6 +590,9 @@ def merge(out: str | Path) -> dict[str, Any]:
                           "per_seed": {s: c["success_rate"] for s, c in per_seed.items()},
                           "train_s": sum(c["train_s"] for c in per_seed.values()),
                           "eval_s": sum(c["eval_s"] for c in per_seed.values())}
+        only = next(iter(per_seed.values()))
+        if len(per_seed) == 1 and "pooled_se" in only:  # one seed: its episodes' binomial SE (comparison_sem)
+            variants[name]["binomial_sem"] = float(only["pooled_se"])
     comparison = annotate_comparisons(variants)
     results = {"settings": settings.to_dict(), "eval_seeds": [settings.eval_seeds()[0], settings.eval_seeds()[-1]],
                "variants": variants, "oracle_frame": comparison["oracle"], "worst_frame": comparison["worst"],
@@ -623,17 +634,6 @@ def _points(fraction: float, signed: bool = False) -> str:
     return f"{100 * fraction:+.1f}" if signed else f"{100 * fraction:.1f}"
 
 
-def _single_seed_binomial_se(results: dict[str, Any]) -> dict[str, float]:
-    """Per variant trained with one seed: the binomial SE of its pooled episodes (the cell's
-    ``pooled_se``, √(p(1−p)/(k·n))), the only error such a number has."""
-    out: dict[str, float] = {}
-    for name, v in results["variants"].items():
-        cells = results.get("cells", {}).get(name, {})
-        if len(v["seeds"]) == 1 and len(cells) == 1 and "pooled_se" in next(iter(cells.values())):
-            out[name] = float(next(iter(cells.values()))["pooled_se"])
-    return out
-
-
 def format_table(results: dict[str, Any]) -> str:
     """The Markdown table of the paper's Tables 1–3: success (%) mean ± SE over seeds and the
     difference to the oracle frame in points ± SE."""
@@ -646,25 +646,24 @@ def format_table(results: dict[str, Any]) -> str:
              "points ± standard error. Δ ablated: an ablation (BASE+modifier) against BASE, points ± standard error.", "",
              "| variant | success (%) | Δ oracle (points) | Δ ablated (points) | seeds | per seed (%) |",
              "| --- | --- | --- | --- | --- | --- |"]
-    binomial = _single_seed_binomial_se(results)
+    # one training seed: no spread over seeds is measured; the episodes' binomial SE is what the
+    # number carries, and the comparisons with it (comparison_sem)
+    binomial = {name: v["binomial_sem"] for name, v in results["variants"].items() if "binomial_sem" in v}
     for name, v in results["variants"].items():
         success = format_mean_sem(100 * v["success_rate"], 100 * v["success_rate_sem"], 1)
         if name in binomial:
-            # one training seed: no spread over seeds is measured; the episodes' binomial SE is
-            # what the number carries
             success = f"{100 * v['success_rate']:.1f} ± {100 * binomial[name]:.1f} (binomial, 1 seed)"
         if name == oracle:
             delta = "oracle"
-        elif "delta_to_oracle" in v and name in binomial and oracle in binomial:
-            delta = (f"{_points(v['delta_to_oracle'], signed=True)} ± "
-                     f"{_points(math.hypot(binomial[name], binomial[oracle]))} (binomial)")
         elif "delta_to_oracle" in v:
             delta = f"{_points(v['delta_to_oracle'], signed=True)} ± {_points(v['delta_to_oracle_sem'])}"
+            delta += " (binomial)" if name in binomial or oracle in binomial else ""
         else:
             delta = "–"
         ablated = "–"
         if "delta_to_base" in v:
             ablated = f"{_points(v['delta_to_base'], signed=True)} ± {_points(v['delta_to_base_sem'])} vs {v['ablation_of']}"
+            ablated += " (binomial)" if name in binomial or v["ablation_of"] in binomial else ""
         per_seed = ", ".join(f"{_points(r)} (seed {k})" for k, r in v["per_seed"].items())
         lines.append(f"| {name} | {success} | {delta} | {ablated} | {len(v['seeds'])} | {per_seed} |")
     if worst is not None and worst != oracle:

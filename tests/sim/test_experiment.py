@@ -204,7 +204,7 @@ def test_the_papers_claims_are_judged_by_their_standard_errors() -> None:
         "dp_base": (0.70, 0.05), "dp_left": (0.60, 0.05), "dp_base_rel": (0.25, 0.05),
         "mof_moe": (0.75, 0.04),  # +5 ± 6.4 over the oracle: not resolved, so Q2 holds "within the errors"
         "mof_ensemble": (0.95, 0.02),  # +25 ± 5.4: beats it
-        "mof_moe+ortho_proj": (0.70, 0.04),  # −5 ± 5.7: not resolved, so Q3 does not hold for MoE
+        "mof_moe+ortho_proj": (0.70, 0.04),  # −5 ± 5.7: not resolved, so Q3 is not shown for MoE
         "mof_ensemble+ortho_proj": (0.0, 0.0),  # −95 ± 2: holds
         "mof_moe+no_aux": (0.90, 0.01), "mof_moe+canonical_left": (0.74, 0.04)}.items()}
     comparison = annotate_comparisons(variants)
@@ -219,7 +219,7 @@ def test_the_papers_claims_are_judged_by_their_standard_errors() -> None:
     assert claims[("ablation", "mof_moe+canonical_left")]["verdict"] == "not resolved"
     text = "\n".join(format_claims(list(claims.values())))
     assert "**Q1**" in text and "+45.0 ± 7.1 points: **holds**" in text and "holds (within the errors)" in text
-    assert "the Gram-Schmidt projection hurts mof_moe: -5.0 ± 5.7 points: **does not hold**" in text
+    assert "the Gram-Schmidt projection hurts mof_moe: -5.0 ± 5.7 points: **not resolved**" in text
     # a worse MoF than the oracle beyond 2 SE fails Q2
     variants["mof_moe"].update(delta_to_oracle=-0.20, delta_to_oracle_sem=0.05)
     worse = [c for c in paper_claims(variants, "dp_base", "dp_base_rel") if c.get("variant") == "mof_moe" and c["claim"] == "Q2"]
@@ -277,6 +277,31 @@ def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
     assert "- **Q1**, the action frame matters: oracle dp_left − worst dp_base: +40.0 ± 8.2 points: **holds**" in table
     assert "- **Q2**, mof_moe matches or beats the oracle frame (dp_left): +10.0 ± 11.5 points: **holds (within the errors)**" in table
     assert (tmp_path / "results.md").read_text().strip() == table and os.path.getsize(tmp_path / "results.png") > 1000
+
+
+def test_one_seed_comparisons_carry_the_binomial_errors(tmp_path: Path) -> None:
+    # one training seed each: the SE over seeds is 0, so the claims must use the episodes'
+    # binomial SEs (a 15-point gap over 20 episodes each is not resolved; with SE 0 it "held")
+    settings = ExperimentSettings(task="serving", variants=("dp_base", "dp_left", "mof_moe"), seeds=(0,), preset="tiny")
+    (tmp_path / SETTINGS_FILE).write_text(json.dumps(settings.to_dict()))
+    rates = {"dp_base": 0.55, "dp_left": 0.70, "mof_moe": 0.80}
+    for name, p in rates.items():
+        d = cell_dir(tmp_path, name, 0)
+        d.mkdir(parents=True)
+        (d / CELL_FILE).write_text(json.dumps({"variant": name, "seed": 0, "success_rate": p, "train_s": 1.0,
+                                               "eval_s": 1.0, "pooled_success_rate": p,
+                                               "pooled_se": math.sqrt(p * (1 - p) / 20)}))  # fmt: skip
+    results = merge(tmp_path)
+    se = {n: math.sqrt(p * (1 - p) / 20) for n, p in rates.items()}
+    assert all(results["variants"][n]["binomial_sem"] == pytest.approx(se[n]) for n in rates)
+    q1, q2 = results["claims"]
+    assert (q1["claim"], q2["claim"]) == ("Q1", "Q2")
+    assert q1["delta"] == pytest.approx(0.15) and q1["delta_sem"] == pytest.approx(math.hypot(se["dp_left"], se["dp_base"]))
+    assert q1["verdict"] == "not resolved" and not q1["holds"]
+    assert q2["delta_sem"] == pytest.approx(math.hypot(se["mof_moe"], se["dp_left"])) and q2["verdict"] == "not resolved"
+    table = format_table(results)
+    assert "| mof_moe | 80.0 ± 8.9 (binomial, 1 seed) | +10.0 ± 13.6 (binomial) |" in table
+    assert "oracle dp_left − worst dp_base: +15.0 ± 15.1 points: **not resolved**" in table, table
 
 
 def test_settings_refuse_what_cannot_run() -> None:
