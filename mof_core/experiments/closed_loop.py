@@ -590,9 +590,8 @@ def merge(out: str | Path) -> dict[str, Any]:
                           "per_seed": {s: c["success_rate"] for s, c in per_seed.items()},
                           "train_s": sum(c["train_s"] for c in per_seed.values()),
                           "eval_s": sum(c["eval_s"] for c in per_seed.values())}
-        only = next(iter(per_seed.values()))
-        if len(per_seed) == 1 and "pooled_se" in only:  # one seed: its episodes' binomial SE (comparison_sem)
-            variants[name]["binomial_sem"] = float(only["pooled_se"])
+        if len(per_seed) == 1 and "pooled_se" in (only := next(iter(per_seed.values()))):
+            variants[name]["binomial_sem"] = float(only["pooled_se"])  # one seed: see comparison_sem
     comparison = annotate_comparisons(variants)
     results = {"settings": settings.to_dict(), "eval_seeds": [settings.eval_seeds()[0], settings.eval_seeds()[-1]],
                "variants": variants, "oracle_frame": comparison["oracle"], "worst_frame": comparison["worst"],

@@ -9,7 +9,7 @@ task's block into PAGE between two marker comments::
 
 The block holds everything the command knows: the command that reproduces the experiment (from
 its ``settings.json``), the table, the paper's claims with their verdicts and the router's
-modulation amplitude (`closed_loop.format_table`), the guard latches and CPU seconds per cell,
+modulation amplitude (`closed_loop.format_table`), the guard latches and wall minutes per cell,
 and the bar chart and router plot (copied next to the page, into ``img/``). Text outside the
 blocks is the page's own (the reading of the numbers) and is kept as it is; a block that is not
 there yet is appended. So every figure in a block is the command's, and a re-merge after more
@@ -87,17 +87,17 @@ def experiment_block(results: dict[str, Any], out: str | Path, page: str | Path)
              f"Held-out seeds {results['eval_seeds'][0]}–{results['eval_seeds'][1]}; the cells can run one "
              f"at a time (`--only VARIANT:SEED`), then `mof experiment --merge --out {_shown_path(str(out))}`.",
              "", format_table(results), ""]  # fmt: skip
-    latches, seconds = [], []
+    latches, minutes = [], []
     for variant in results["variants"]:
         per_seed = results["cells"][variant]
         counts = [str(sum(r["guard_latches"] for r in per_seed[k]["per_checkpoint"])) for k in sorted(per_seed, key=int)]
         latches.append(f"{variant} {' / '.join(counts)}")
-        seconds.append(f"{variant} {results['variants'][variant]['train_s'] / len(per_seed) / 60:.0f} + "
+        minutes.append(f"{variant} {results['variants'][variant]['train_s'] / len(per_seed) / 60:.0f} + "
                        f"{results['variants'][variant]['eval_s'] / len(per_seed) / 60:.0f}")
     if latches:
         total = s["last_k"] * s["episodes"]
         lines += [f"Guard latches (of {total} episodes, per seed): {'; '.join(latches)}.", "",
-                  f"Minutes per cell, training + evaluation (wall, mean over seeds): {'; '.join(seconds)}.", ""]
+                  f"Minutes per cell, training + evaluation (wall, mean over seeds): {'; '.join(minutes)}.", ""]
     for source, name, alt in ((out / CHART_FILE, f"experiment_{task}.png", f"{task} variants"),
                               (out / f"router_{task}.png", f"experiment_{task}_router.png", f"{task} router")):
         if source.exists():

@@ -43,7 +43,7 @@ def empty_huge_pages(shape: Sequence[int], dtype: torch.dtype) -> torch.Tensor:
     """An uninitialised contiguous CPU tensor whose memory is advised to be huge pages (see the
     module docstring); a plain ``torch.empty`` below `HUGE_PAGE_MIN_BYTES` or where not offered."""
     numel = math.prod(shape)
-    nbytes = numel * torch.empty((), dtype=dtype).element_size()
+    nbytes = numel * dtype.itemsize
     if nbytes < HUGE_PAGE_MIN_BYTES or not huge_pages_enabled():
         return torch.empty(tuple(shape), dtype=dtype)
     mapping = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)

@@ -4,7 +4,6 @@ before it spins; exit 0, no traceback."""
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import time
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from mof_ros.processes import stop_process
 from tests.ros.rosutil import REPO_ROOT
 
 pytestmark = pytest.mark.ros
@@ -49,47 +49,39 @@ sys.exit(run_node(Busy, ["busy"]))
 """
 
 
-def _start(tmp_path: Path, env: dict[str, str], build_s: float) -> tuple[subprocess.Popen, Path]:
-    trace = tmp_path / "trace.txt"
-    proc = subprocess.Popen([sys.executable, "-c", _NODE, str(trace), str(build_s)], env=env, cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    return proc, trace
-
-
-def _wait_for(trace: Path, line: str, proc: subprocess.Popen, count: int = 1, timeout: float = 60.0) -> None:
+def _wait_for(trace: Path, line: str, proc: subprocess.Popen, log: Path, count: int = 1, timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
     while (trace.read_text().splitlines().count(line) if trace.exists() else 0) < count:
-        assert proc.poll() is None, proc.communicate()[0]
+        assert proc.poll() is None, log.read_text()
         assert time.monotonic() < deadline, f"no {line!r} within {timeout} s"
         time.sleep(0.01)
 
 
-def test_sigint_ends_the_spin_between_callbacks(ros_env: dict[str, str], tmp_path: Path) -> None:
-    proc, trace = _start(tmp_path, ros_env, 0.0)
+def _interrupted(build_s: float, line: str, count: int, env: dict[str, str], tmp_path: Path) -> tuple[int | None, str, list[str]]:
+    """Start the node, SIGINT it once `line` is in its trace `count` times (`stop_process`: SIGKILL
+    if it is not gone 30 s later, also when the test fails); its exit code, output and trace."""
+    trace, log = tmp_path / "trace.txt", tmp_path / "node.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-c", _NODE, str(trace), str(build_s)], env=env, cwd=REPO_ROOT,
+                                stdout=out, stderr=subprocess.STDOUT)
     try:
-        _wait_for(trace, "begin", proc, count=3)  # inside the third callback (busy 0.18 s of every 0.2 s)
-        proc.send_signal(signal.SIGINT)
-        output, _ = proc.communicate(timeout=30)
+        _wait_for(trace, line, proc, log, count)
+        code = stop_process(proc, timeout=30.0)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0 and "Traceback" not in output, output
-    lines = trace.read_text().splitlines()
+        stop_process(proc)
+    return code, log.read_text(), trace.read_text().splitlines()
+
+
+def test_sigint_ends_the_spin_between_callbacks(ros_env: dict[str, str], tmp_path: Path) -> None:
+    # the SIGINT comes inside the third callback (busy 0.18 s of every 0.2 s)
+    code, output, lines = _interrupted(0.0, "begin", 3, ros_env, tmp_path)
+    assert code == 0 and "Traceback" not in output, output
     # every callback that began also ended: the stop waited for it (a KeyboardInterrupt cut it short)
     assert lines.count("begin") >= 3 and lines.count("begin") == lines.count("end"), lines
     assert lines[-1] == "end"
 
 
 def test_sigint_while_the_node_is_built_stops_it_before_it_spins(ros_env: dict[str, str], tmp_path: Path) -> None:
-    proc, trace = _start(tmp_path, ros_env, 2.0)
-    try:
-        _wait_for(trace, "building", proc)
-        proc.send_signal(signal.SIGINT)
-        output, _ = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0 and "Traceback" not in output, output
-    assert trace.read_text().splitlines() == ["building", "built"]  # built to the end, never spun
+    code, output, lines = _interrupted(2.0, "building", 1, ros_env, tmp_path)
+    assert code == 0 and "Traceback" not in output, output
+    assert lines == ["building", "built"]  # built to the end, never spun
