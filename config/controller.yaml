@@ -38,6 +38,10 @@ controller_node:
       # Odometry kept to anchor a chunk at its stamp (s), and how far outside it a stamp may lie.
       odom_history_s: 10.0
       odom_lookup_tolerance_s: 0.05
+      # A chunk stamped before that history, with nothing commanded yet since the start or a reset,
+      # is anchored at the earliest reading if the base stood still within these (m, rad) since.
+      odom_at_rest_position_m: 0.002
+      odom_at_rest_angle_rad: 0.005
       # A joint measured further than this outside its limits is not trusted (rad).
       joint_limit_tolerance_rad: 0.05
       # Odometry jump: between readings dt apart the base may move at most

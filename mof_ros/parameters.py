@@ -58,6 +58,8 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
         "inputs.wrench_timeout_s": (0.001, 10.0),
         "inputs.odom_history_s": (0.1, 600.0),
         "inputs.odom_lookup_tolerance_s": (0.0, 10.0),
+        "inputs.odom_at_rest_position_m": (0.0, 0.1),
+        "inputs.odom_at_rest_angle_rad": (0.0, 0.2),
         "inputs.joint_limit_tolerance_rad": (0.0, 1.0),
         "inputs.odom_max_speed_m_s": (0.01, 100.0),
         "inputs.odom_max_yaw_rate_rad_s": (0.01, 100.0),

@@ -116,6 +116,13 @@ class InputConfig:
     odom_history_s: float = 10.0
     #: A chunk stamp may lie this far outside the odometry history (nearest pose is used).
     odom_lookup_tolerance_s: float = 0.05
+    #: A chunk stamped before the odometry history, while nothing has been commanded since the
+    #: start or the last clock rewind, is anchored at the earliest reading when every stored
+    #: reading lies within these of it (the base stood still, so its pose at the stamp is that
+    #: one): the readings of the stamp are missing when the controller joined the odometry stream
+    #: late or lost readings in a stall right after a reset. Otherwise the chunk is refused.
+    odom_at_rest_position_m: float = 0.002
+    odom_at_rest_angle_rad: float = 0.005
     #: A joint measured further than this outside its limits is not trusted (hold).
     joint_limit_tolerance_rad: float = 0.05
     #: Odometry discontinuity bound: between two readings Δt apart the base may move at most
@@ -148,6 +155,8 @@ class InputConfig:
             raise ValueError(f"inputs.require_wrench must be a bool, got {self.require_wrench!r}")
         _positive("inputs.odom_history_s", self.odom_history_s)
         _non_negative("inputs.odom_lookup_tolerance_s", self.odom_lookup_tolerance_s)
+        _non_negative("inputs.odom_at_rest_position_m", self.odom_at_rest_position_m)
+        _non_negative("inputs.odom_at_rest_angle_rad", self.odom_at_rest_angle_rad)
         _non_negative("inputs.joint_limit_tolerance_rad", self.joint_limit_tolerance_rad)
         if not isinstance(self.latency_compensation, bool):
             raise ValueError(f"inputs.latency_compensation must be a bool, got {self.latency_compensation!r}")

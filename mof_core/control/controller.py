@@ -479,9 +479,25 @@ class WholeBodyController:
             latest = self.odom.latest_time
             if stamp > latest and now - latest <= self.config.inputs.odom_timeout_s:
                 return self.odom.latest_pose().copy()
+            if self._at_rest_before_history(stamp):
+                return self.odom.earliest_pose().copy()
             return self.odom.lookup(stamp)
         except LookupError as exc:
             raise ChunkRejected(f"cannot anchor the chunk in odom: {exc}") from exc
+
+    def _at_rest_before_history(self, stamp: float) -> bool:
+        """Whether a stamp before the odometry history may take its earliest pose: nothing has
+        been anchored since the start or the last rewind (the controller has commanded no motion,
+        the robot's command timeout keeps it still) and every stored reading lies within
+        ``inputs.odom_at_rest_*`` of the earliest, so the base stood still from the stamp on.
+        This is the chunk the policy planned on readings the controller never got (it joined the
+        stream late, or lost readings in a stall right after a reset: "no odometry at t=0.550:
+        the history starts at 1.760" in `mof sim`, a replan period held)."""
+        inputs = self.config.inputs
+        if math.isfinite(self.queue.newest_stamp) or stamp >= self.odom.earliest_time - inputs.odom_lookup_tolerance_s:
+            return False
+        distance, angle = self.odom.deviation_from_earliest()
+        return distance <= inputs.odom_at_rest_position_m and angle <= inputs.odom_at_rest_angle_rad
 
     def reset_guard(self) -> None:
         """/wbc/reset_guard: release the latched wrench guard."""

@@ -5,6 +5,10 @@ them in odom with the base pose at t_s, ᵒT_target = ᵒT_b(t_s) · ᵇT_target
 in the world while the base drives. `lookup` interpolates between the two poses around t_s
 (position linearly, rotation on SO(3)); a stamp up to ``tolerance`` outside the stored span
 takes the nearest pose, anything further raises LookupError.
+
+`deviation_from_earliest` measures how far the stored poses stray from the earliest one, the
+largest ‖pᵢ − p₀‖ and the largest angle of R₀ᵀRᵢ: zero for a base that stood still over the
+stored span (the controller's test before it extrapolates the earliest pose back in time).
 """
 
 from __future__ import annotations
@@ -40,6 +44,30 @@ class OdomHistory:
         if self._end == self._start:
             raise LookupError("no odometry received yet")
         return float(self._times[self._end - 1])
+
+    @property
+    def earliest_time(self) -> float:
+        if self._end == self._start:
+            raise LookupError("no odometry received yet")
+        return float(self._times[self._start])
+
+    def earliest_pose(self) -> np.ndarray:
+        if self._end == self._start:
+            raise LookupError("no odometry received yet")
+        return self._poses[self._start]
+
+    def deviation_from_earliest(self) -> tuple[float, float]:
+        """(metres, radians): the largest distance and rotation angle of a stored pose from the
+        earliest one; (0, 0) for an empty history."""
+        if self._end == self._start:
+            return 0.0, 0.0
+        poses = self._poses[self._start : self._end]
+        first = poses[0]
+        distance = float(np.max(np.linalg.norm(poses[:, :3, 3] - first[:3, 3], axis=1)))
+        # angle of R₀ᵀRᵢ from its trace, clipped against rounding: cos θ = (tr − 1) / 2
+        traces = np.einsum("ij,nij->n", first[:3, :3], poses[:, :3, :3])
+        angle = float(np.max(np.arccos(np.clip((traces - 1.0) / 2.0, -1.0, 1.0))))
+        return distance, angle
 
     def latest_pose(self) -> np.ndarray:
         if self._end == self._start:

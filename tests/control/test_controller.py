@@ -161,12 +161,42 @@ def test_a_chunk_whose_odometry_never_comes_is_refused_after_the_chunk_timeout()
 def test_a_chunk_outside_the_odometry_history_is_refused() -> None:
     inputs = dataclasses.replace(ControllerConfig().inputs, odom_history_s=0.5)
     controller, robot = make(dataclasses.replace(ControllerConfig(), inputs=inputs))
-    robot.feed(0.0)
-    t = robot.run(0.0, 200, DT)
+    t = start_tracking(controller, robot)  # a chunk has been anchored: the base may have moved since
+    t = robot.run(t, 200, DT)
     reason = controller.submit_chunk(home_chunk(t - 1.5), t)  # 1.5 s ago: odometry kept for 0.5 s
     assert "cannot anchor" in reason
     out = controller.step(t)
     assert out.status.mode == HOLDING and "cannot anchor" in out.status.reason
+
+
+def _first_chunk_before_the_history(drift: np.ndarray) -> tuple[WholeBodyController, KinematicRobot, ControlOutput]:
+    """`mof sim` (a CI run): the policy's first chunk, stamped 0.55 on readings the controller never
+    got, is anchored once the controller's history holds 1.76 … 2.0 only. The base stands at a
+    non-trivial pose and moves by ``drift`` (x, y, yaw) per reading over the history."""
+    controller, robot = make(ControllerConfig(inputs=dataclasses.replace(ControllerConfig().inputs, require_wrench=False)))
+    left, right = ee_poses(pinocchio_model(), home_positions())
+    assert controller.submit_chunk(chunk_from_poses(0.55, lambda i: (left, right)), 0.55) == ""  # no odometry yet
+    start = planar_pose(0.4, -0.2, 0.3)
+    for k, stamp in enumerate(np.round(np.arange(1.76, 2.005, 0.01), 2)):
+        robot.base = start @ planar_pose(*(k * drift))
+        robot.feed(float(stamp))
+    return controller, robot, controller.step(2.0)
+
+
+def test_a_first_chunk_before_the_odometry_history_is_anchored_where_the_base_stood_still() -> None:
+    controller, _, out = _first_chunk_before_the_history(np.array([1e-5, 0.0, 1e-5]))  # sensor noise
+    assert out.status.mode == TRACKING, out.status.reason
+    left = ee_poses(pinocchio_model(), home_positions())[0]
+    np.testing.assert_allclose(controller.queue.positions[0, 0], (planar_pose(0.4, -0.2, 0.3) @ left)[:3, 3], atol=1e-9)
+
+
+@pytest.mark.parametrize("drift", [np.array([2e-4, 0.0, 0.0]), np.array([0.0, 0.0, 3e-4])], ids=["driven", "turned"])
+def test_a_first_chunk_before_the_odometry_history_of_a_moving_base_is_refused(drift: np.ndarray) -> None:
+    # 24 readings: 4.8 mm or 7.2 mrad away from the earliest, beyond the 2 mm / 5 mrad at rest
+    _, _, out = _first_chunk_before_the_history(drift)
+    assert out.status.mode == HOLDING and "cannot anchor" in out.status.reason, out.status.reason
+    assert "the history starts at 1.760" in out.status.reason
+    assert not out.velocity.any()
 
 
 def test_guard_latches_in_the_cycle_that_sees_the_wrench_and_releases_only_on_reset() -> None:

@@ -47,3 +47,28 @@ def test_out_of_order_and_empty() -> None:
     h.append(1.0, pose(1.0))
     with pytest.raises(ValueError, match="not after"):
         h.append(1.0, pose(1.0))
+
+
+def test_deviation_from_earliest_is_the_largest_distance_and_angle_of_the_stored_poses() -> None:
+    rng = np.random.default_rng(7)
+    h = OdomHistory(span_s=0.2, tolerance_s=0.05)
+    assert h.deviation_from_earliest() == (0.0, 0.0)
+    poses = []
+    for i in range(60):  # the span keeps the last ~21: the earliest stored one is the reference
+        T = np.eye(4)
+        T[:3, :3] = pin.exp3(rng.normal(scale=0.3, size=3))
+        T[:3, 3] = rng.normal(size=3)
+        poses.append(T)
+        h.append(0.01 * i, T)
+    kept = [p for i, p in enumerate(poses) if 0.01 * i >= h.earliest_time - 1e-12]
+    np.testing.assert_array_equal(h.earliest_pose(), kept[0])
+    distance, angle = h.deviation_from_earliest()
+    assert distance == pytest.approx(max(np.linalg.norm(p[:3, 3] - kept[0][:3, 3]) for p in kept), rel=1e-12)
+    # the angle against Pinocchio's log map, ‖log(R₀ᵀRᵢ)‖
+    assert angle == pytest.approx(max(np.linalg.norm(pin.log3(kept[0][:3, :3].T @ p[:3, :3])) for p in kept), abs=1e-7)
+    still = OdomHistory(span_s=1.0, tolerance_s=0.05)
+    for i in range(10):
+        still.append(0.01 * i, poses[0])
+    assert still.deviation_from_earliest() == pytest.approx((0.0, 0.0), abs=1e-7)
+    with pytest.raises(LookupError):
+        _ = OdomHistory(span_s=1.0, tolerance_s=0.05).earliest_time

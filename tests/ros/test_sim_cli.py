@@ -209,7 +209,10 @@ def test_a_scripted_run_on_the_exported_domain_counts_what_the_recording_shows(
     # The policy's first chunk can reach the controller before the controller's first /clock (its
     # sim clock then reads 0: "chunk stamped 0.540 s in the future"), and the new episode's first
     # chunk before the cycle that notices the rewind ("out-of-order chunk: stamp 0.550 is not newer
-    # than the last accepted 6.950"): both are tracked (tests/ros/test_controller_node.py). Counted
+    # than the last accepted 6.950"): both are tracked (tests/ros/test_controller_node.py). So is a
+    # first chunk whose readings the controller never got, the base standing still ("cannot anchor
+    # the chunk in odom: no odometry at t=0.550: the history starts at 1.760", a CI run of stop 18:
+    # tests/control/test_controller.py). Counted
     # in refusals ("action chunk refused: …") and in holds, whose reason repeats a refusal
     # ("holding: chunk refused: …") or names a sensor ("holding: joint states are stamped …").
     controller_log = logs["controller_node"].splitlines()
