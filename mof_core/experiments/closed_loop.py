@@ -32,6 +32,11 @@ Layout of OUT::
 
 Resumable: a cell with ``cell.json`` is not touched again; an interrupted one resumes training
 from its ``latest`` checkpoint and re-runs only the checkpoints without an ``eval`` file.
+
+The records (everything but ``checkpoints/``, ``latest`` and ``demos/``) are all that merging and
+resuming a finished cell read: the experiments of docs/experiments.md keep them under version
+control in ``docs/experiments/<task>/`` (its ``.gitignore`` leaves out the weights and the
+demonstrations), so a fresh checkout goes on where the last one stopped.
 """
 
 from __future__ import annotations
@@ -246,7 +251,8 @@ def register(settings: ExperimentSettings, out: Path) -> ExperimentSettings:
 
 def ensure_demos(settings: ExperimentSettings, out: Path, progress: bool = True) -> Path:
     """The demonstration store every cell trains on: ``settings.data``, or ``OUT/demos``
-    generated once by ``mof demos`` (low-dimensional; finished when ``demos.json`` exists)."""
+    generated once by ``mof demos`` (low-dimensional; finished when ``demos.json`` and the store
+    exist)."""
     from mof_core.data.store import EpisodeStore
 
     if settings.data is not None:
@@ -254,7 +260,9 @@ def ensure_demos(settings: ExperimentSettings, out: Path, progress: bool = True)
     else:
         store_path = out / DEMOS_DIR
         with _locked(out):
-            if not (out / DEMOS_SUMMARY).exists():
+            # the summary marks a finished store; without the store (records kept, demonstrations
+            # not: docs/experiments/.gitignore) they are made again from the same seeds
+            if not (out / DEMOS_SUMMARY).exists() or not store_path.exists():
                 import argparse
 
                 from sim_bridge import demos_cli
@@ -395,8 +403,10 @@ def run_experiment(settings: ExperimentSettings, out: str | Path, workers: int =
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     register(settings, out)
-    store_path = ensure_demos(settings, out, progress)
     pending = [c for c in cells if not (cell_dir(out, *c) / CELL_FILE).exists()]
+    # Finished cells need no demonstrations: a directory of records only (docs/experiments/<task>,
+    # whose demos/ and weights are not kept) merges without regenerating them.
+    store_path = ensure_demos(settings, out, progress) if pending else Path(settings.data or out / DEMOS_DIR)
     bar = tqdm(total=len(cells), initial=len(cells) - len(pending), desc=f"experiment {settings.task}", unit="cell",
                file=sys.stderr, disable=not progress, dynamic_ncols=True)
     results = []

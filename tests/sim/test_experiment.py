@@ -13,6 +13,7 @@ import json
 import math
 import os
 import shlex
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +164,42 @@ def test_experiment_writes_results_table_chart_and_resumes(tmp_path: Path, capsy
     assert page.read_text() == text + "\nAfter.\n"
     assert main(["experiment", "--out", str(out), "--page", str(page)]) == 2  # --page needs --merge
     assert "--page goes with --merge" in capsys.readouterr().err
+
+    # the records docs/experiments/.gitignore keeps under version control suffice: a copy of them
+    # alone (no weights, no demonstrations) merges to the same results and resumes without training
+    kept = _version_controlled(out)
+    assert kept and not any(f.startswith("demos/") or "/checkpoints/" in f or f.endswith(("/latest", ".lock"))
+                            for f in kept)
+    for name in VARIANTS:
+        assert {f"cells/{name}/seed_0/cell.json", f"cells/{name}/seed_0/eval/step_0000003.json",
+                f"cells/{name}/seed_0/eval/step_0000006.json"} <= set(kept)
+    assert {"settings.json", "demos.json", "results.json", "results.md", "results.png"} <= set(kept)
+    records = tmp_path / "records"
+    for f in kept:
+        (records / f).parent.mkdir(parents=True, exist_ok=True)
+        (records / f).write_bytes((out / f).read_bytes())
+    assert merge(records) == merge(out)
+    before = _mtimes(records / "cells")
+    assert main(_command(records)) == 0
+    assert _mtimes(records / "cells") == before and not (records / "demos").exists()
+    capsys.readouterr()
+
+
+def _version_controlled(out: Path) -> list[str]:
+    """The files of an experiment directory that ``docs/experiments/.gitignore`` keeps, were it
+    ``docs/experiments/lift_tray`` (asked of git itself: ``git check-ignore --no-index``)."""
+    repo = Path(__file__).resolve().parents[2]
+    inside = subprocess.run(["git", "-C", str(repo), "rev-parse", "--is-inside-work-tree"], capture_output=True, text=True)
+    if inside.returncode != 0 or not (repo / "docs" / "experiments" / ".gitignore").exists():
+        pytest.skip("not a git checkout of the repository: the ignore rules cannot be asked")
+    files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
+    asked = "".join(f"docs/experiments/lift_tray/{f}\n" for f in files)
+    proc = subprocess.run(["git", "-C", str(repo), "check-ignore", "--no-index", "--stdin"], input=asked,
+                          capture_output=True, text=True)
+    assert proc.returncode in (0, 1), proc.stderr  # 0: some are ignored, 1: none, 128: an error
+    ignored = {line.removeprefix("docs/experiments/lift_tray/") for line in proc.stdout.splitlines()}
+    assert any(f.startswith("cells/") and "/checkpoints/" in f for f in ignored)  # the weights are not kept
+    return [f for f in files if f not in ignored]
 
 
 def test_oracle_is_the_best_single_frame_dp_and_deltas_carry_both_errors() -> None:
