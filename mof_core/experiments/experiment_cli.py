@@ -7,6 +7,9 @@
     mof experiment … --only VARIANT:SEED [VARIANT:SEED …]     one cell (a cluster job), no merge
     mof experiment --merge --out DIR [--json]                   combine the finished cells
     mof experiment --merge --out DIR --page docs/experiments.md  … and write DIR's block of the page
+    mof experiment --across DIR DIR DIR … --out ACROSS [--page docs/experiments.md]
+                   the router's amplitude against MoF-MoE's advantage, Spearman ρ across tasks
+                   (`mof_core.experiments.across_tasks`)
 
 Every variant × seed (a cell) trains on the same demonstrations (``OUT/demos``, made once by
 ``mof demos``, or ``--data``) with the same steps and hyperparameters (``scripts/main-job``'s:
@@ -24,6 +27,7 @@ import argparse
 import json
 import sys
 
+from mof_core.experiments.across_tasks import across_tasks, format_across
 from mof_core.experiments.closed_loop import (
     FIRST_EVAL_SEED,
     MAIN_JOB_OVERRIDES,
@@ -33,7 +37,7 @@ from mof_core.experiments.closed_loop import (
     parse_cell,
     run_experiment,
 )
-from mof_core.experiments.page import write_page
+from mof_core.experiments.page import ACROSS_BLOCK, across_block, replace_block, write_page
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,8 +67,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="processes: cells in parallel (default 1)")
     parser.add_argument("--only", nargs="+", metavar="VARIANT:SEED", help="run only these cells; merge later")
     parser.add_argument("--merge", action="store_true", help="only combine the finished cells of --out")
+    parser.add_argument("--across", nargs="+", metavar="DIR",
+                        help="one experiment directory per task: merge each, correlate MoF-MoE's router amplitude "
+                             "with its advantage over the oracle frame across them; writes --out/across.json")
     parser.add_argument("--page", metavar="PAGE",
-                        help="with --merge: write this experiment's generated block into the Markdown page "
+                        help="with --merge or --across: write the generated block into the Markdown page "
                              "PAGE (docs/experiments.md), its plots into PAGE's img/; the rest of PAGE is kept")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -72,8 +79,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        if args.page and not args.merge:
-            raise ValueError("--page goes with --merge (the page shows merged results)")
+        if args.page and not (args.merge or args.across):
+            raise ValueError("--page goes with --merge or --across (the page shows merged results)")
+        if args.across:
+            if args.merge or args.task or args.variants or args.only:
+                raise ValueError("--across takes experiment directories only (no --merge, --task, --variants, --only)")
+            across = across_tasks(args.across, args.out)
+            if args.page:
+                replace_block(args.page, ACROSS_BLOCK, across_block(across, args.out, args.page, list(args.across)))
+            print(json.dumps(across) if args.json else format_across(across))
+            return 0
         if args.merge:
             results = merge(args.out)
             if args.page:

@@ -107,20 +107,45 @@ def experiment_block(results: dict[str, Any], out: str | Path, page: str | Path)
     return "\n".join(lines)
 
 
-def write_page(page: str | Path, results: dict[str, Any], out: str | Path) -> Path:
-    """Replace (or append) the block of ``results``' task in ``page``; the rest of the page stays."""
+#: the name of the cross-task block (`across_block`), in place of a task's
+ACROSS_BLOCK = "across tasks"
+
+
+def across_block(result: dict[str, Any], out: str | Path, page: str | Path, directories: list[str]) -> str:
+    """The generated Markdown of `mof_core.experiments.across_tasks.across_tasks`: the command,
+    the per-task table with ρ, and the scatter (copied into ``<page's directory>/img/``)."""
+    from mof_core.experiments.across_tasks import ACROSS_PLOT, format_across
+
+    out, page = Path(out), Path(page)
+    command = " ".join(shlex.quote(a) for a in ["mof", "experiment", "--across", *map(_shown_path, directories),
+                                                "--out", _shown_path(str(out))])
+    lines = [begin_marker(ACROSS_BLOCK), "", "```bash", command, "```", "", format_across(result), ""]
+    if (out / ACROSS_PLOT).exists():
+        img = page.parent / "img"
+        img.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / ACROSS_PLOT, img / "experiment_across_tasks.png")
+        lines += ["![router modulation vs MoF-MoE advantage](img/experiment_across_tasks.png)", ""]
+    lines.append(end_marker(ACROSS_BLOCK))
+    return "\n".join(lines)
+
+
+def replace_block(page: str | Path, name: str, block: str) -> Path:
+    """Replace (or append) the block called ``name`` in ``page``; the rest of the page stays."""
     page = Path(page)
-    task = results["settings"]["task"]
-    block = experiment_block(results, out, page)
     text = page.read_text() if page.exists() else PAGE_TITLE
-    begin, end = begin_marker(task), end_marker(task)
+    begin, end = begin_marker(name), end_marker(name)
     start = text.find(begin)
     if start >= 0:
         stop = text.find(end, start)
         if stop < 0:
-            raise ValueError(f"{page}: the block of {task} has no end marker ({end!r}); nothing written")
+            raise ValueError(f"{page}: the block of {name} has no end marker ({end!r}); nothing written")
         text = text[:start] + block + text[stop + len(end):]
     else:
         text = text.rstrip("\n") + "\n\n" + block + "\n"
     page.write_text(text)
     return page
+
+
+def write_page(page: str | Path, results: dict[str, Any], out: str | Path) -> Path:
+    """Replace (or append) the block of ``results``' task in ``page``; the rest of the page stays."""
+    return replace_block(page, results["settings"]["task"], experiment_block(results, out, page))
