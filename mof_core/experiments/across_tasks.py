@@ -21,14 +21,13 @@ with at least one usable task, the scatter ``DIR/router_modulation.png``.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from mof_core.analysis.router_modulation import plot_amplitude_vs_advantage, spearman_amplitude_vs_advantage
-from mof_core.experiments.closed_loop import ROUTER_VARIANT, merge
+from mof_core.experiments.closed_loop import ROUTER_VARIANT, _write_json, merge
 
 ACROSS_FILE = "across.json"
 ACROSS_PLOT = "router_modulation.png"
@@ -81,9 +80,7 @@ def across_tasks(directories: Sequence[str | Path], out: str | Path) -> dict[str
     if usable:
         result["plot"] = plot_amplitude_vs_advantage(amplitude, advantage, out / ACROSS_PLOT,
                                                      title="Router modulation vs MoF-MoE advantage, this project's tasks")
-    tmp = out / (ACROSS_FILE + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(out / ACROSS_FILE)
+    _write_json(out / ACROSS_FILE, result)
     return result
 
 

@@ -249,16 +249,19 @@ def register(settings: ExperimentSettings, out: Path) -> ExperimentSettings:
     return ExperimentSettings.from_dict(merged)
 
 
+def demo_store_path(settings: ExperimentSettings, out: Path) -> Path:
+    """Where the cells' demonstrations are: ``settings.data``, or ``OUT/demos``."""
+    return Path(settings.data) if settings.data is not None else out / DEMOS_DIR
+
+
 def ensure_demos(settings: ExperimentSettings, out: Path, progress: bool = True) -> Path:
     """The demonstration store every cell trains on: ``settings.data``, or ``OUT/demos``
     generated once by ``mof demos`` (low-dimensional; finished when ``demos.json`` and the store
     exist)."""
     from mof_core.data.store import EpisodeStore
 
-    if settings.data is not None:
-        store_path = Path(settings.data)
-    else:
-        store_path = out / DEMOS_DIR
+    store_path = demo_store_path(settings, out)
+    if settings.data is None:
         with _locked(out):
             # the summary marks a finished store; without the store (records kept, demonstrations
             # not: docs/experiments/.gitignore) they are made again from the same seeds
@@ -406,7 +409,7 @@ def run_experiment(settings: ExperimentSettings, out: str | Path, workers: int =
     pending = [c for c in cells if not (cell_dir(out, *c) / CELL_FILE).exists()]
     # Finished cells need no demonstrations: a directory of records only (docs/experiments/<task>,
     # whose demos/ and weights are not kept) merges without regenerating them.
-    store_path = ensure_demos(settings, out, progress) if pending else Path(settings.data or out / DEMOS_DIR)
+    store_path = ensure_demos(settings, out, progress) if pending else demo_store_path(settings, out)
     bar = tqdm(total=len(cells), initial=len(cells) - len(pending), desc=f"experiment {settings.task}", unit="cell",
                file=sys.stderr, disable=not progress, dynamic_ncols=True)
     results = []
