@@ -13,7 +13,15 @@ Protocol (App. C, scaled to this machine). For each variant v and training seed 
    wall-clock latency would otherwise decide the result);
 3. the cell's success rate is the mean over its K checkpoints, p_{v,s} = (1/K) Σ_k p_{v,s,k}.
 
-Per variant: the mean over seeds p̄_v ± its standard error over seeds (`report.mean_and_sem`).
+Per variant: the mean over seeds p̄_v ± its standard error over seeds (`report.mean_and_sem`),
+floored at its standard error over the held-out episodes (`episode_sem`): with q_e the success
+of episode e averaged over every seed and checkpoint, SE_ep = √((1/n²) Σ_e (q_e − q̄)²), the
+binomial SE √(p(1−p)/n) for one seed or for seeds that agree episode by episode. Why a floor:
+every cell is evaluated on the same n held-out episodes, so the spread over training seeds does
+not see how those episodes were drawn, and with 2–3 seeds it is itself noisy (three seeds at
+19/20 each have an SE over seeds of 0, which is not a resolved rate). The episode is the unit
+because the seeds share it: pooling S·n rollouts as independent would shrink the error √S-fold
+for seeds that fail the same episodes.
 The oracle frame is the single-frame DP variant (``dp_<frame>``) with the highest p̄, chosen
 after the fact as in the paper's Table 1 (so it is biased upward: the max of noisy means); every
 variant's difference to it is Δ_v = p̄_v − p̄_oracle, with SE √(SE_v² + SE_oracle²) (the seeds of
@@ -444,10 +452,48 @@ def run_experiment(settings: ExperimentSettings, out: str | Path, workers: int =
 
 
 def comparison_sem(variant: dict[str, Any]) -> float:
-    """The standard error a comparison carries for this variant's success: the SE over its
-    training seeds; with one seed, where no spread is measured (its SE over seeds is 0), the
-    binomial SE of its pooled episodes (``binomial_sem``, set by `merge`)."""
-    return float(variant.get("binomial_sem", variant["success_rate_sem"]))
+    """The standard error this variant's success carries (in the table, the chart and every
+    comparison): the larger of its SE over training seeds and its SE over the held-out episodes
+    (``episode_sem``, set by `merge` from the evaluation records; see the module docstring). With
+    one seed the SE over seeds is 0 and the episodes' is all that is measured. A rate of 0 or 1
+    on every episode has an SE of 0 either way: it is only as certain as its n episodes say."""
+    return max(float(variant["success_rate_sem"]), float(variant.get("episode_sem", 0.0)))
+
+
+def episode_successes(out: Path, variant: str, cells: dict[str, dict[str, Any]]) -> dict[int, list[bool]] | None:
+    """Every evaluation rollout of the variant's finished cells by held-out episode seed (one entry
+    per seed × checkpoint); None when a cell's ``eval`` records are missing or do not say
+    ``success`` (a cell written before they did)."""
+    by_episode: dict[int, list[bool]] = {}
+    for seed, cell in cells.items():
+        rows = cell.get("per_checkpoint") or []
+        if not rows:
+            return None
+        for row in rows:
+            path = cell_dir(out, variant, int(seed)) / EVAL_DIR / f"{row['checkpoint']}.json"
+            if not path.exists():
+                return None
+            for episode in json.loads(path.read_text())["per_episode"]:
+                if "success" not in episode:
+                    return None
+                by_episode.setdefault(int(episode["seed"]), []).append(bool(episode["success"]))
+    return by_episode or None
+
+
+def episode_sem(by_episode: dict[int, list[bool]]) -> float:
+    """SE over held-out episodes, √((1/n²) Σ_e (q_e − q̄)²) with q_e episode e's mean success
+    (the module docstring); the binomial SE when every episode has one rollout."""
+    q = [sum(v) / len(v) for v in by_episode.values()]
+    n = len(q)
+    mean = math.fsum(q) / n
+    return math.sqrt(math.fsum((x - mean) ** 2 for x in q)) / n
+
+
+def _floor_note(is_floor: bool, seeds: int) -> str:
+    """The table's note that an error is `comparison_sem`'s episode SE, not the SE over seeds."""
+    if not is_floor:
+        return ""
+    return " (episodes, 1 seed)" if seeds == 1 else " (episodes)"
 
 
 def oracle_comparison(variants: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -603,8 +649,9 @@ def merge(out: str | Path) -> dict[str, Any]:
                           "per_seed": {s: c["success_rate"] for s, c in per_seed.items()},
                           "train_s": sum(c["train_s"] for c in per_seed.values()),
                           "eval_s": sum(c["eval_s"] for c in per_seed.values())}
-        if len(per_seed) == 1 and "pooled_se" in (only := next(iter(per_seed.values()))):
-            variants[name]["binomial_sem"] = float(only["pooled_se"])  # one seed: see comparison_sem
+        if (by_episode := episode_successes(out, name, per_seed)) is not None:  # the floor of comparison_sem
+            variants[name].update(episodes=len(by_episode), rollouts=sum(map(len, by_episode.values())),
+                                  episode_sem=episode_sem(by_episode))
     comparison = annotate_comparisons(variants)
     results = {"settings": settings.to_dict(), "eval_seeds": [settings.eval_seeds()[0], settings.eval_seeds()[-1]],
                "variants": variants, "oracle_frame": comparison["oracle"], "worst_frame": comparison["worst"],
@@ -653,29 +700,30 @@ def format_table(results: dict[str, Any]) -> str:
     oracle, worst = results["oracle_frame"], results["worst_frame"]
     lines = [f"**{s['task']}**: closed-loop success (%), mean ± standard error over training seeds of the mean over "
              f"the last {s['last_k']} checkpoints × {s['episodes']} held-out episodes ({s['steps']} steps, "
-             f"preset {s['preset']}). Δ oracle: difference to the oracle frame "
+             f"preset {s['preset']}), or the SE over the held-out episodes where that is larger "
+             "(marked episodes: the binomial SE for one seed). Δ oracle: difference to the oracle frame "
              f"({oracle or 'none: no dp_<frame> variant ran'}, the best single-frame DP chosen after the fact), "
              "points ± standard error. Δ ablated: an ablation (BASE+modifier) against BASE, points ± standard error.", "",
              "| variant | success (%) | Δ oracle (points) | Δ ablated (points) | seeds | per seed (%) |",
              "| --- | --- | --- | --- | --- | --- |"]
-    # one training seed: no spread over seeds is measured; the episodes' binomial SE is what the
-    # number carries, and the comparisons with it (comparison_sem)
-    binomial = {name: v["binomial_sem"] for name, v in results["variants"].items() if "binomial_sem" in v}
-    for name, v in results["variants"].items():
-        success = format_mean_sem(100 * v["success_rate"], 100 * v["success_rate_sem"], 1)
-        if name in binomial:
-            success = f"{100 * v['success_rate']:.1f} ± {100 * binomial[name]:.1f} (binomial, 1 seed)"
+    # the error shown is comparison_sem's: the SE over seeds, or the SE over the held-out episodes
+    # where that is larger (always with one seed, where no spread is measured), and it says which
+    variants = results["variants"]
+    floored = {name for name, v in variants.items() if v.get("episode_sem", 0.0) > v["success_rate_sem"]}
+    for name, v in variants.items():
+        success = format_mean_sem(100 * v["success_rate"], 100 * comparison_sem(v), 1)
+        success += _floor_note(name in floored, len(v["seeds"]))
         if name == oracle:
             delta = "oracle"
         elif "delta_to_oracle" in v:
             delta = f"{_points(v['delta_to_oracle'], signed=True)} ± {_points(v['delta_to_oracle_sem'])}"
-            delta += " (binomial)" if name in binomial or oracle in binomial else ""
+            delta += " (episodes)" if name in floored or oracle in floored else ""
         else:
             delta = "–"
         ablated = "–"
         if "delta_to_base" in v:
             ablated = f"{_points(v['delta_to_base'], signed=True)} ± {_points(v['delta_to_base_sem'])} vs {v['ablation_of']}"
-            ablated += " (binomial)" if name in binomial or v["ablation_of"] in binomial else ""
+            ablated += " (episodes)" if name in floored or v["ablation_of"] in floored else ""
         per_seed = ", ".join(f"{_points(r)} (seed {k})" for k, r in v["per_seed"].items())
         lines.append(f"| {name} | {success} | {delta} | {ablated} | {len(v['seeds'])} | {per_seed} |")
     if worst is not None and worst != oracle:
@@ -700,16 +748,16 @@ def format_table(results: dict[str, Any]) -> str:
 
 
 def bar_chart(results: dict[str, Any], path: Path) -> None:
-    """Success (%) per variant ± SE over seeds; the oracle frame green, a dashed line at its mean."""
+    """Success (%) per variant ± its SE (`comparison_sem`); the oracle frame green, a dashed line at its mean."""
     names = list(results["variants"])
     fig, (ax,) = new_figure(1, max(6.0, 0.7 * len(names) + 2))
     values = [100 * results["variants"][n]["success_rate"] for n in names]
-    errors = [100 * results["variants"][n]["success_rate_sem"] for n in names]
+    errors = [100 * comparison_sem(results["variants"][n]) for n in names]
     oracle = results["oracle_frame"]
     bar_panel(ax, names, values, errors, "success (%)", highlight=(oracle,) if oracle else ())
     if oracle is not None:
         ax.axhline(100 * results["variants"][oracle]["success_rate"], color="#3a7", linestyle="--", linewidth=1)
     ax.set_ylim(0, 105)
     s = results["settings"]
-    save_figure(fig, path, f"{s['task']}: closed-loop success (mean ± SE over seeds {s['seeds']})\n"
+    save_figure(fig, path, f"{s['task']}: closed-loop success (mean over seeds {s['seeds']} ± SE, floored at the episodes')\n"
                            f"last {s['last_k']} checkpoints × {s['episodes']} held-out episodes, {s['steps']} steps")

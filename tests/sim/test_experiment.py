@@ -28,6 +28,7 @@ from mof_core.experiments.closed_loop import (
     ablation_comparison,
     annotate_comparisons,
     cell_dir,
+    comparison_sem,
     format_claims,
     format_table,
     merge,
@@ -94,12 +95,20 @@ def test_experiment_writes_results_table_chart_and_resumes(tmp_path: Path, capsy
     table = (out / "results.md").read_text()
     rows = {line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ")}
     assert set(VARIANTS) <= set(rows) and all("±" in rows[n] for n in VARIANTS) and "oracle" in rows["dp_left"]
-    # one training seed: the error shown is the cell's binomial SE over its k × n episodes
+    # one training seed: the error shown is the SE over the 2 held-out episodes, each episode's
+    # success averaged over the 2 checkpoints (read back from the eval records)
     for name in VARIANTS:
         cell = results["cells"][name]["0"]
         p = cell["pooled_success_rate"]
         assert math.isclose(cell["pooled_se"], math.sqrt(p * (1 - p) / 4))  # 2 checkpoints × 2 episodes
-        assert f"| {100 * p:.1f} ± {100 * cell['pooled_se']:.1f} (binomial, 1 seed) |" in rows[name]
+        q = np.zeros(2)
+        for row in cell["per_checkpoint"]:
+            saved = json.loads((cell_dir(out, name, 0) / "eval" / f"{row['checkpoint']}.json").read_text())
+            q += [e["success"] / 2 for e in saved["per_episode"]]
+        se = float(np.sqrt(np.sum((q - q.mean()) ** 2)) / 2)
+        assert results["variants"][name]["episode_sem"] == pytest.approx(se)
+        shown = f"| {100 * p:.1f} ± {100 * se:.1f}" + (" (episodes, 1 seed) |" if se > 0 else " |")
+        assert shown in rows[name], rows[name]
     png = (out / "results.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 1000
 
@@ -323,22 +332,67 @@ def test_one_seed_comparisons_carry_the_binomial_errors(tmp_path: Path) -> None:
     (tmp_path / SETTINGS_FILE).write_text(json.dumps(settings.to_dict()))
     rates = {"dp_base": 0.55, "dp_left": 0.70, "mof_moe": 0.80}
     for name, p in rates.items():
-        d = cell_dir(tmp_path, name, 0)
-        d.mkdir(parents=True)
-        (d / CELL_FILE).write_text(json.dumps({"variant": name, "seed": 0, "success_rate": p, "train_s": 1.0,
-                                               "eval_s": 1.0, "pooled_success_rate": p,
-                                               "pooled_se": math.sqrt(p * (1 - p) / 20)}))  # fmt: skip
+        _finished_cell(tmp_path, name, 0, [i < round(20 * p) for i in range(20)])
     results = merge(tmp_path)
     se = {n: math.sqrt(p * (1 - p) / 20) for n, p in rates.items()}
-    assert all(results["variants"][n]["binomial_sem"] == pytest.approx(se[n]) for n in rates)
+    assert all(results["variants"][n]["episode_sem"] == pytest.approx(se[n]) for n in rates)
     q1, q2 = results["claims"]
     assert (q1["claim"], q2["claim"]) == ("Q1", "Q2")
     assert q1["delta"] == pytest.approx(0.15) and q1["delta_sem"] == pytest.approx(math.hypot(se["dp_left"], se["dp_base"]))
     assert q1["verdict"] == "not resolved" and not q1["holds"]
     assert q2["delta_sem"] == pytest.approx(math.hypot(se["mof_moe"], se["dp_left"])) and q2["verdict"] == "not resolved"
     table = format_table(results)
-    assert "| mof_moe | 80.0 ± 8.9 (binomial, 1 seed) | +10.0 ± 13.6 (binomial) |" in table
+    assert "| mof_moe | 80.0 ± 8.9 (episodes, 1 seed) | +10.0 ± 13.6 (episodes) |" in table
     assert "oracle dp_left − worst dp_base: +15.0 ± 15.1 points: **not resolved**" in table, table
+
+
+def _finished_cell(out: Path, name: str, seed: int, successes: list[bool]) -> None:
+    """A finished cell of one checkpoint whose held-out episodes (EVAL_SEEDS order) had these outcomes."""
+    d = cell_dir(out, name, seed)
+    (d / "eval").mkdir(parents=True)
+    episodes = [{"seed": EVAL_SEEDS[0] + i, "success": ok} for i, ok in enumerate(successes)]
+    (d / "eval" / "step_0000006.json").write_text(json.dumps({"per_episode": episodes}))
+    rate = sum(successes) / len(successes)
+    (d / CELL_FILE).write_text(json.dumps({"variant": name, "seed": seed, "success_rate": rate, "train_s": 1.0,
+                                           "eval_s": 1.0, "per_checkpoint": [{"checkpoint": "step_0000006", "step": 6}]}))  # fmt: skip
+
+
+def test_seeds_that_agree_are_floored_at_the_episodes_error(tmp_path: Path) -> None:
+    # three seeds at 19/20 each have an SE over seeds of 0; the error the table shows and the
+    # comparisons carry is then the SE over the 20 held-out episodes they share: the binomial SE
+    # over 20 when they fail the same episode, √3 smaller when each fails another; a variant whose
+    # seeds spread more than its episodes keeps its SE over seeds
+    variants = ("dp_base", "dp_left", "mof_moe", "mof_moe+no_aux")
+    settings = ExperimentSettings(task="serving", variants=variants, seeds=(0, 1, 2), preset="tiny")
+    (tmp_path / SETTINGS_FILE).write_text(json.dumps(settings.to_dict()))
+    outcomes = {
+        "dp_base": [[i < 11 for i in range(20)]] * 3,  # 55 %, the same episodes failed
+        "dp_left": [[i < k for i in range(20)] for k in (10, 14, 18)],  # 50, 70, 90 %
+        "mof_moe": [[i < 16 for i in range(20)]] * 3,  # 80 %
+        "mof_moe+no_aux": [[i != s for i in range(20)] for s in range(3)],  # 95 %, a different failure each
+    }
+    for name, per_seed in outcomes.items():
+        for seed, successes in enumerate(per_seed):
+            _finished_cell(tmp_path, name, seed, successes)
+    v = merge(tmp_path)["variants"]
+    binomial20 = {n: math.sqrt(p * (1 - p) / 20) for n, p in {"dp_base": 0.55, "mof_moe": 0.8}.items()}
+    for name in ("dp_base", "mof_moe"):
+        assert v[name]["success_rate_sem"] == pytest.approx(0.0, abs=1e-12)
+        assert comparison_sem(v[name]) == pytest.approx(binomial20[name]) and v[name]["episodes"] == 20
+    # no_aux: q_e = 2/3 on three episodes, 1 on 17: √(3·(2/3 − 0.95)² + 17·0.05²) / 20
+    no_aux = math.sqrt(3 * (2 / 3 - 0.95) ** 2 + 17 * 0.05**2) / 20
+    assert v["mof_moe+no_aux"]["rollouts"] == 60 and comparison_sem(v["mof_moe+no_aux"]) == pytest.approx(no_aux)
+    assert no_aux < math.sqrt(0.95 * 0.05 / 20) / math.sqrt(2)  # an independent failure per seed: smaller
+    left_sem = 0.2 / math.sqrt(3)  # sample std 0.2 over 3 seeds, above its episodes' SE
+    assert v["dp_left"]["episode_sem"] < left_sem and comparison_sem(v["dp_left"]) == pytest.approx(left_sem)
+    assert v["mof_moe+no_aux"]["delta_to_base_sem"] == pytest.approx(math.hypot(no_aux, binomial20["mof_moe"]))
+    results = json.loads((tmp_path / "results.json").read_text())
+    q1 = results["claims"][0]  # dp_left − dp_base: 15 points against √(11.5² + 11.1²), not resolved
+    assert q1["delta_sem"] == pytest.approx(math.hypot(left_sem, binomial20["dp_base"])) and q1["verdict"] == "not resolved"
+    table = format_table(results)
+    assert f"| mof_moe+no_aux | 95.0 ± {100 * no_aux:.1f} (episodes) |" in table
+    assert "| dp_left | 70.0 ± 11.5 | oracle |" in table  # its own spread, not marked
+    assert "vs mof_moe (episodes)" in table and "± 0.0" not in table
 
 
 def test_settings_refuse_what_cannot_run() -> None:
