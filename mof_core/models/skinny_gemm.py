@@ -10,7 +10,8 @@ The sum order differs from MKL's, so results agree to float round-off (tests: 1e
 
 bf16 weights (the bf16 inference path) go through a second kernel of the same shape, built from
 its own source: each bf16 W row is streamed (half the bytes) and widened to fp32 in registers,
-X stays fp32, so every product is exact and accumulates in fp32. The widening is two unpacks
+X stays fp32, so every product is exact and accumulates in fp32 (which shapes it takes depends on
+whether the CPU has bf16 arithmetic: `bf16_kernel_limits`). The widening is two unpacks
 against zero per 64-byte load, which leave the elements in an interleaved order; X is permuted
 to that order once per call instead (1-thread paper config, the kernel's products of a chunk
 interleaved with the shift-based widening in one process: 0.97× the time, median of 5 runs). Outside the size range
@@ -44,11 +45,18 @@ import torch
 #: N=4, O=1024, K=5120: 4.8 ms vs 11.1 ms), is even at N = 16, and loses for N = 32 or K ≤ 256.
 MAX_ROWS = 16
 MIN_REDUCTION = 512
-#: the bf16-weight kernel's row limit: it widens each W vector once per 4 input rows, so for 16
-#: rows torch's bf16 product (oneDNN) is faster (1 thread, E=4, N=16, O=256, K=1280: 0.27 vs
+#: the bf16-weight kernel's row limit on a CPU with bf16 arithmetic (AVX512_BF16 / AMX, where
+#: oneDNN's bf16 products are native): the kernel widens each W vector once per 4 input rows, so
+#: for 16 rows torch's bf16 product is faster there (1 thread, E=4, N=16, O=256, K=1280: 0.27 vs
 #: 0.49 ms), for 8 rows even (0.23 ms each at K=1280), and for 4 rows 2× slower (O=1024, K=5120:
-#: 4.2 vs 2.0 ms).
+#: 4.2 vs 2.0 ms). Below MIN_REDUCTION torch's product runs there too.
 MAX_ROWS_BF16 = 8
+#: … and on a CPU without it (an Ice Lake: AVX-512F but no BF16), where torch's bf16 product is
+#: emulated: the kernel was faster at every shape of a paper-config chunk (1 thread, E=4: N=16,
+#: O=256, K=1280 0.50 vs 1.60 ms; N=16, O=14336, K=570 19 vs 41 ms; N=8, O=1024, K=256 0.27 vs
+#: 0.73 ms; N=16, O=20, K=256 0.02 vs 0.11 ms), so it takes every product of up to 16 rows.
+MAX_ROWS_BF16_EMULATED = 16
+MIN_REDUCTION_BF16_EMULATED = 1
 
 _SOURCE = r"""
 #include <immintrin.h>
@@ -215,6 +223,35 @@ def _cpu_has_avx512() -> bool:
         return False
 
 
+def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
+    """The feature flags of /proc/cpuinfo's first processor (``flags``; ``Features`` on ARM);
+    ``cpuinfo`` is the file's text (read here when None); unreadable → no flag."""
+    fields = _first_processor(cpuinfo)
+    return frozenset(fields.get("flags", fields.get("features", "")).split())
+
+
+def native_bf16(cpuinfo: str | None = None) -> bool:
+    """Whether the CPU computes in bf16 itself (AVX512_BF16 or AMX-BF16), so that torch's bf16
+    products and convolutions (oneDNN) are native; without it they are emulated, and slower
+    than fp32 for the ResNet trunks (`mof_core.policy.mof.MoFPolicy.set_inference_dtype`)."""
+    return bool({"avx512_bf16", "amx_bf16"} & cpu_flags(cpuinfo))
+
+
+_NATIVE_BF16: bool | None = None
+
+
+def bf16_kernel_limits() -> tuple[int, int]:
+    """(most input rows, least reduction length) for which the bf16-weight kernel runs instead of
+    torch's bf16 product: `MAX_ROWS_BF16`, `MIN_REDUCTION` with native bf16 (`native_bf16`),
+    `MAX_ROWS_BF16_EMULATED`, `MIN_REDUCTION_BF16_EMULATED` without (the CPU is read once)."""
+    global _NATIVE_BF16
+    if _NATIVE_BF16 is None:
+        _NATIVE_BF16 = native_bf16()
+    if _NATIVE_BF16:
+        return MAX_ROWS_BF16, MIN_REDUCTION
+    return MAX_ROWS_BF16_EMULATED, MIN_REDUCTION_BF16_EMULATED
+
+
 def _cache_dir() -> Path:
     return Path(os.environ.get("MOF_KERNEL_CACHE", Path.home() / ".cache" / "mof" / "kernels"))
 
@@ -231,23 +268,29 @@ def _writable_cache_dir() -> Path:
     raise RuntimeError(f"no writable directory for the compiled kernel (tried {_cache_dir()})")
 
 
+def _first_processor(cpuinfo: str | None) -> dict[str, str]:
+    """/proc/cpuinfo's first processor as lower-case key → value (``cpuinfo`` its text, read here
+    when None; unreadable → empty)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.strip().split("\n\n", 1)[0].splitlines():
+        key, sep, value = line.partition(":")
+        if sep:
+            fields.setdefault(key.strip().lower(), value.strip())
+    return fields
+
+
 def cpu_identity(cpuinfo: str | None = None) -> str:
     """What ``-march=native`` depends on: the machine, and of /proc/cpuinfo's first processor
     the vendor, family, model, model name and the sorted feature flags (``flags``; ``Features``
     on ARM). ``cpuinfo`` is the file's text (read here when None); unreadable → the machine only."""
     import platform
 
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            cpuinfo = ""
-    first = cpuinfo.strip().split("\n\n", 1)[0]
-    fields: dict[str, str] = {}
-    for line in first.splitlines():
-        key, sep, value = line.partition(":")
-        if sep:
-            fields.setdefault(key.strip().lower(), value.strip())
+    fields = _first_processor(cpuinfo)
     parts = [platform.machine()]
     for key in ("vendor_id", "cpu family", "model", "model name", "cpu implementer", "cpu part"):
         parts.append(f"{key}={fields.get(key, '')}")
@@ -388,8 +431,9 @@ def batched_linear_bf16_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch
 
 def _batched_linear_bf16(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     e, n, k = x.shape
+    max_rows, min_reduction = bf16_kernel_limits()
     use_kernel = (
-        n <= MAX_ROWS_BF16 and k >= MIN_REDUCTION and x.device.type == "cpu"
+        n <= max_rows and k >= min_reduction and x.device.type == "cpu"
         and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
     )
     lib = _LINEAR_BF16.library() if use_kernel else None

@@ -57,6 +57,7 @@ from mof_core.frames import (
     stack_expert_transforms,
     transform_state,
 )
+from mof_core.models import skinny_gemm
 from mof_core.models.batched import StackedDiT, StackedUnet1D, loop_unet
 from mof_core.models.dit import DiTDenoiser
 from mof_core.models.grouped import grouped_unet
@@ -243,12 +244,18 @@ class MoFPolicy(nn.Module):
         """The dtype the frame experts' weights are stored in (fp32, or bf16 for inference)."""
         return next(self.denoisers[0].parameters()).dtype
 
-    def set_inference_dtype(self, dtype: torch.dtype, device: torch.device | str = "cpu") -> None:
+    def set_inference_dtype(self, dtype: torch.dtype, device: torch.device | str = "cpu",
+                            trunk_dtype: torch.dtype | None = None) -> None:
         """Store the frame experts' weights once, stacked, in `dtype` (``torch.bfloat16`` or
-        ``torch.float32``), and the cameras' ResNet-18 trunks in `dtype` too (the paper config's
-        three trunks, two 84×84 frames each: 134 → 72 ms a chunk on the 2-core CPU); the rest of the
+        ``torch.float32``), and the cameras' ResNet-18 trunks in `trunk_dtype`; the rest of the
         observation encoder (spatial softmax, projections, proprioception, objects) and the
         router stay fp32.
+
+        ``trunk_dtype=None`` picks it: `dtype`, except bf16 on a CPU without bf16 arithmetic
+        (`mof_core.models.skinny_gemm.native_bf16`: no AVX512_BF16 / AMX), where the trunks stay
+        fp32 because oneDNN emulates bf16 convolutions there. Measured, the paper config's three
+        trunks (two 84×84 frames each), 1 thread: with native bf16 134 → 72 ms a chunk; on an
+        Ice Lake without it 67–73 ms in fp32 against 107 ms in bf16.
 
         Where the casts are in bf16 (everything else is fp32): the experts' products round their
         input to bf16 and return fp32 (`mof_core.models.skinny_gemm.batched_linear`, the batched
@@ -259,8 +266,11 @@ class MoFPolicy(nn.Module):
         (``set_inference_dtype(torch.float32)`` converts back)."""
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"inference dtype must be torch.float32 or torch.bfloat16, got {dtype}")
+        if trunk_dtype is None:
+            emulated = dtype == torch.bfloat16 and torch.device(device).type == "cpu" and not skinny_gemm.native_bf16()
+            trunk_dtype = torch.float32 if emulated else dtype
         self._executor().bind(dtype, device)
-        self.obs_encoder.set_trunk_dtype(dtype)
+        self.obs_encoder.set_trunk_dtype(trunk_dtype)
 
     def expert_predictions(
         self, x_m: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, execution: Execution | None = None

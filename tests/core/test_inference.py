@@ -107,7 +107,7 @@ def test_bf16_actions_within_tolerance_of_fp32(name: str) -> None:
     obs = synthetic_observation(policy.config, 2, 0)
     ref = policy.predict_action(obs, gen())
     bf = copy.deepcopy(policy)
-    bf.set_inference_dtype(torch.bfloat16)
+    bf.set_inference_dtype(torch.bfloat16, trunk_dtype=torch.bfloat16)
     assert bf.expert_dtype == torch.bfloat16
     # the cameras' trunks are bf16; the softmax heads, projections and the router stay fp32
     for param_name, p in bf.obs_encoder.named_parameters():
@@ -123,6 +123,30 @@ def test_bf16_actions_within_tolerance_of_fp32(name: str) -> None:
     bf.set_inference_dtype(torch.float32)
     assert bf.expert_dtype == torch.float32
     assert all(p.dtype == torch.float32 for p in bf.obs_encoder.parameters())
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_trunks_follow_the_cpus_bf16_arithmetic(native: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``trunk_dtype=None``: bf16 trunks where the CPU computes bf16 itself, fp32 trunks where
+    oneDNN would emulate it (slower than fp32 there); the experts are bf16 either way, an explicit
+    trunk dtype wins, and fp32 inference keeps fp32 trunks."""
+    from mof_core.models import skinny_gemm
+    from mof_core.policy.config import CameraConfig, VisionConfig
+
+    monkeypatch.setattr(skinny_gemm, "native_bf16", lambda cpuinfo=None: native)
+    config = preset("tiny", vision=VisionConfig(cameras=(CameraConfig("head", crop=(76, 76)),), feature_dim=16,
+                                                num_keypoints=8))
+    policy = build_policy(config).eval()
+
+    def trunk() -> torch.dtype:
+        return next(p.dtype for n, p in policy.obs_encoder.named_parameters() if ".backbone." in n)
+
+    policy.set_inference_dtype(torch.bfloat16)
+    assert policy.expert_dtype == torch.bfloat16 and trunk() == (torch.bfloat16 if native else torch.float32)
+    policy.set_inference_dtype(torch.bfloat16, trunk_dtype=torch.bfloat16)
+    assert trunk() == torch.bfloat16
+    policy.set_inference_dtype(torch.float32)
+    assert policy.expert_dtype == torch.float32 and trunk() == torch.float32
 
 
 def test_a_bf16_trunk_keeps_its_softmax_in_fp32_and_its_features_close() -> None:

@@ -66,3 +66,20 @@ def test_the_built_library_is_named_by_the_key(tmp_path: Path, monkeypatch: pyte
     if skinny_gemm.cpu_identity() != skinny_gemm.cpu_identity(SAPPHIRE):
         other = skinny_gemm.kernel_cache_key(skinny_gemm._SOURCE, version, skinny_gemm.cpu_identity(SAPPHIRE))
         assert f"mof_batched_linear_{other}.so" not in built
+
+
+def test_native_bf16_is_read_from_the_first_processors_flags() -> None:
+    # Sapphire Rapids has AVX512_BF16 and AMX; the same text without them is an Ice Lake
+    assert skinny_gemm.native_bf16(SAPPHIRE)
+    assert "avx512f" in skinny_gemm.cpu_flags(SAPPHIRE)
+    ice_lake = SAPPHIRE.replace(" avx512_bf16 amx_tile", "", 1).replace(" amx_bf16", "")
+    assert not skinny_gemm.native_bf16(ice_lake) and "avx512f" in skinny_gemm.cpu_flags(ice_lake)
+    assert skinny_gemm.cpu_flags("") == frozenset() and not skinny_gemm.native_bf16("")
+
+
+def test_bf16_kernel_limits_follow_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    # with bf16 arithmetic torch's product takes 16 rows and short reductions; without, the kernel
+    monkeypatch.setattr(skinny_gemm, "_NATIVE_BF16", True)
+    assert skinny_gemm.bf16_kernel_limits() == (skinny_gemm.MAX_ROWS_BF16, skinny_gemm.MIN_REDUCTION) == (8, 512)
+    monkeypatch.setattr(skinny_gemm, "_NATIVE_BF16", False)
+    assert skinny_gemm.bf16_kernel_limits() == (16, 1)
