@@ -8,7 +8,8 @@ Y_e = X_e W_eᵀ + b_e (`mof_core.models.skinny_gemm.batched_linear`: a streamin
 for the skinny inference case, ``torch.baddbmm`` otherwise):
 
 * Conv1d (kernel κ, stride s, padding p) as im2col: y_e = unfold(x_e) W_eᵀ + b_e with
-  W_e ∈ ℝ^{O×Cκ} and unfold(x_e) ∈ ℝ^{BT'×Cκ};
+  W_e ∈ ℝ^{O×Cκ} and unfold(x_e) ∈ ℝ^{BT'×Cκ} (`skinny_gemm.batched_conv1d`: where a kernel
+  runs, it builds the unfold rows itself from the unpadded x);
 * ConvTranspose1d (κ=4, s=2, p=1, Diffusion Policy's upsampler) as one product
   Y_e = x_e W_e ∈ ℝ^{BT×O×4} followed by the overlap-add
   y[2t] = Y₁[t] + Y₃[t−1],  y[2t+1] = Y₂[t] + Y₀[t+1];
@@ -61,7 +62,7 @@ from torch import nn
 from mof_core.models.dit import DiTBlock, DiTDenoiser
 from mof_core.models.fused_norm import group_norm_mish
 from mof_core.models.huge_pages import empty_huge_pages
-from mof_core.models.skinny_gemm import batched_linear
+from mof_core.models.skinny_gemm import batched_conv1d, batched_linear
 from mof_core.models.unet1d import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
 
 
@@ -211,16 +212,7 @@ class _Conv:
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """x (E, B, T, C) → (E, B, T', O)."""
-        e, b, t, c = x.shape
-        if self.kernel == 1 and self.stride == 1:
-            cols = x.reshape(e, b * t, c)
-            t_out = t
-        else:
-            xp = F.pad(x, (0, 0, self.padding, self.padding)) if self.padding else x
-            patches = xp.unfold(2, self.kernel, self.stride)  # (E, B, T', C, κ): C-major like W
-            t_out = patches.shape[2]
-            cols = patches.reshape(e, b * t_out, c * self.kernel)
-        return batched_linear(cols, self.weight, self.bias).view(e, b, t_out, -1)
+        return batched_conv1d(x, self.weight, self.bias, self.kernel, self.stride, self.padding)
 
 
 class _ConvTranspose:

@@ -35,10 +35,11 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 #: the kernel runs for at most this many input rows and at least this reduction length: measured
 #: on the 2-core CI CPU (1 thread), it reads W at ~2× MKL's rate for N ≤ 8, K ≥ 1024 (e.g. E=4,
@@ -58,9 +59,24 @@ MAX_ROWS_BF16 = 8
 MAX_ROWS_BF16_EMULATED = 16
 MIN_REDUCTION_BF16_EMULATED = 1
 
+#: the im2col row builder both kernels' convolutions use (C, included in both sources)
+_IM2COL_SOURCE = r"""
+/* row t of the im2col of one channels-last sequence xs (T, C): row[c·κ + j] = xs[t·s − p + j, c]
+   (C-major, as a (O, C, κ) weight flattens), zero where t·s − p + j leaves [0, T) */
+static void im2col_row(const float* xs, long T, long C, long kernel, long stride, long padding, long t, float* row) {
+    for (long j = 0; j < kernel; j++) {
+        long ti = t * stride - padding + j;
+        if (ti < 0 || ti >= T) { for (long c = 0; c < C; c++) row[c * kernel + j] = 0.0f; }
+        else { const float* src = xs + ti * C; for (long c = 0; c < C; c++) row[c * kernel + j] = src[c]; }
+    }
+}
+"""
+
 _SOURCE = r"""
 #include <immintrin.h>
 #include <stddef.h>
+#include <stdlib.h>
+""" + _IM2COL_SOURCE + r"""
 
 /* out[i*4 + j] = <w row i, x row j> for ro <= 4 rows of w and rn <= 4 rows of x (length K). */
 static inline void block4x4(const float* w, const float* x, long K, int ro, int rn, float* out) {
@@ -84,8 +100,8 @@ static inline void block4x4(const float* w, const float* x, long K, int ro, int 
 }
 
 /* Y[e, n, o] = bias[e, o] + sum_k X[e, n, k] W[e, o, k];  all contiguous, bias may be NULL. */
-int mof_batched_linear(const float* X, const float* W, const float* bias, float* Y,
-                       long E, long N, long O, long K, int nthreads) {
+static void products(const float* X, const float* W, const float* bias, float* Y,
+                     long E, long N, long O, long K, int nthreads) {
     long ob = (O + 3) / 4;
     #pragma omp parallel for collapse(2) schedule(dynamic, 8) num_threads(nthreads)
     for (long e = 0; e < E; e++) {
@@ -104,6 +120,25 @@ int mof_batched_linear(const float* X, const float* W, const float* bias, float*
             }
         }
     }
+}
+int mof_batched_linear(const float* X, const float* W, const float* bias, float* Y,
+                       long E, long N, long O, long K, int nthreads) {
+    products(X, W, bias, Y, E, N, O, K, nthreads);
+    return 0;
+}
+
+/* Conv1d of X (E, B, T, C) fp32, channels last: the products of its im2col rows (`im2col_row`,
+   built here instead of torch's pad, unfold and reshape copy) with W (E, O, C·κ); Y (E, B·T', O) */
+int mof_batched_conv1d(const float* X, const float* W, const float* bias, float* Y,
+                       long E, long B, long T, long C, long kernel, long stride, long padding,
+                       long O, int nthreads) {
+    long To = (T + 2 * padding - kernel) / stride + 1, K = C * kernel, N = B * To;
+    float* rows = (float*)malloc(sizeof(float) * (size_t)(E * N * K));
+    if (!rows) return 1;
+    for (long eb = 0; eb < E * B; eb++)
+        for (long t = 0; t < To; t++) im2col_row(X + eb * T * C, T, C, kernel, stride, padding, t, rows + (eb * To + t) * K);
+    products(rows, W, bias, Y, E, N, O, K, nthreads);
+    free(rows);
     return 0;
 }
 """
@@ -121,6 +156,7 @@ _SOURCE_BF16 = r"""
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+""" + _IM2COL_SOURCE + r"""
 
 static inline float bf16_to_float(uint16_t v) { uint32_t u = (uint32_t)v << 16; float f; memcpy(&f, &u, 4); return f; }
 /* 16 bf16 → 16 fp32: the bf16 bits are the upper half of the fp32 ones */
@@ -130,7 +166,7 @@ static inline __m512 widen16(__m256i v) { return _mm512_castsi512_ps(_mm512_slli
    Each full 32-element chunk of a W row is one 64-byte load widened by two unpacks against zero
    (the bf16 bits land in the upper half of each 32-bit lane, in the order
    0-3 8-11 16-19 24-27 | 4-7 12-15 20-23 28-31); xp holds X permuted to that order chunk by chunk
-   (`permute_x`), so the sums are the same products. The last K mod 32 elements are in X's order. */
+   (`permute_row`), so the sums are the same products. The last K mod 32 elements are in X's order. */
 static inline void block4x4_bf16(const uint16_t* w, const float* xp, long K, int ro, int rn, float* out) {
     __m512 acc[4][4];
     const __m512i zero = _mm512_setzero_si512();
@@ -165,32 +201,26 @@ static inline void block4x4_bf16(const uint16_t* w, const float* xp, long K, int
     for (int i = 0; i < ro; i++) for (int j = 0; j < rn; j++) out[i * 4 + j] = _mm512_reduce_add_ps(acc[i][j]);
 }
 
-/* rows (length K) of X into the chunk order block4x4_bf16 reads (two two-source permutes per
+/* one row (length K) of X into the chunk order block4x4_bf16 reads (two two-source permutes per
    32 elements); the tail (K mod 32) is copied */
-static void permute_x(const float* x, float* xp, long rows, long K) {
+static void permute_row(const float* s, float* d, long K) {
     /* source index of each output lane: lo takes 0-3 8-11 16-19 24-27, hi 4-7 12-15 20-23 28-31
        (indices ≥ 16 select from the second register, elements 16-31) */
     const __m512i lo_idx = _mm512_setr_epi32(0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27);
     const __m512i hi_idx = _mm512_setr_epi32(4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28, 29, 30, 31);
-    for (long r = 0; r < rows; r++) {
-        const float* s = x + r * K;
-        float* d = xp + r * K;
-        long k = 0;
-        for (; k + 32 <= K; k += 32) {
-            __m512 a = _mm512_loadu_ps(s + k), b = _mm512_loadu_ps(s + k + 16);
-            _mm512_storeu_ps(d + k, _mm512_permutex2var_ps(a, lo_idx, b));
-            _mm512_storeu_ps(d + k + 16, _mm512_permutex2var_ps(a, hi_idx, b));
-        }
-        for (; k < K; k++) d[k] = s[k];
+    long k = 0;
+    for (; k + 32 <= K; k += 32) {
+        __m512 a = _mm512_loadu_ps(s + k), b = _mm512_loadu_ps(s + k + 16);
+        _mm512_storeu_ps(d + k, _mm512_permutex2var_ps(a, lo_idx, b));
+        _mm512_storeu_ps(d + k + 16, _mm512_permutex2var_ps(a, hi_idx, b));
     }
+    for (; k < K; k++) d[k] = s[k];
 }
 
-int mof_batched_linear_bf16(const float* X, const uint16_t* W, const uint16_t* bias, float* Y,
-                            long E, long N, long O, long K, int nthreads) {
+/* Y[e, n, o] = bias[e, o] + sum_k xp[e, n, k] W[e, o, k], xp in the permuted order */
+static void products_bf16(const float* xp, const uint16_t* W, const uint16_t* bias, float* Y,
+                          long E, long N, long O, long K, int nthreads) {
     long ob = (O + 3) / 4;
-    float* xp = (float*)malloc(sizeof(float) * (size_t)(E * N * K));
-    if (!xp) return 1;
-    permute_x(X, xp, E * N, K);
     #pragma omp parallel for collapse(2) schedule(dynamic, 8) num_threads(nthreads)
     for (long e = 0; e < E; e++) {
         for (long b = 0; b < ob; b++) {
@@ -208,6 +238,37 @@ int mof_batched_linear_bf16(const float* X, const uint16_t* W, const uint16_t* b
             }
         }
     }
+}
+
+int mof_batched_linear_bf16(const float* X, const uint16_t* W, const uint16_t* bias, float* Y,
+                            long E, long N, long O, long K, int nthreads) {
+    float* xp = (float*)malloc(sizeof(float) * (size_t)(E * N * K));
+    if (!xp) return 1;
+    for (long r = 0; r < E * N; r++) permute_row(X + r * K, xp + r * K, K);
+    products_bf16(xp, W, bias, Y, E, N, O, K, nthreads);
+    free(xp);
+    return 0;
+}
+
+/* Conv1d of X (E, B, T, C) fp32, channels last, as the product of its im2col rows
+   (`im2col_row`) with W (E, O, C·κ), each row built here and permuted into the order the
+   products read, instead of torch's pad, unfold and reshape copy. Y (E, B·T', O),
+   T' = (T + 2p − κ) / s + 1. */
+int mof_batched_conv1d_bf16(const float* X, const uint16_t* W, const uint16_t* bias, float* Y,
+                            long E, long B, long T, long C, long kernel, long stride, long padding,
+                            long O, int nthreads) {
+    long To = (T + 2 * padding - kernel) / stride + 1, K = C * kernel, N = B * To;
+    float* xp = (float*)malloc(sizeof(float) * (size_t)(E * N * K));
+    float* row = (float*)malloc(sizeof(float) * (size_t)K);
+    if (!xp || !row) { free(xp); free(row); return 1; }
+    for (long eb = 0; eb < E * B; eb++) {
+        for (long t = 0; t < To; t++) {
+            im2col_row(X + eb * T * C, T, C, kernel, stride, padding, t, row);
+            permute_row(row, xp + (eb * To + t) * K, K);
+        }
+    }
+    free(row);
+    products_bf16(xp, W, bias, Y, E, N, O, K, nthreads);
     free(xp);
     return 0;
 }
@@ -307,10 +368,16 @@ def kernel_cache_key(source: str, compiler_version: str, cpu: str | None = None)
 _LINEAR_ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_int]
 
 
-def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: Sequence[type] | None = None) -> ctypes.CDLL:
+#: the bf16 convolution's: X, W, bias, Y, then E, B, T, C, kernel, stride, padding, O, then the thread count
+_CONV_ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 8 + [ctypes.c_int]
+
+
+def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: Sequence[type] | None = None,
+           more: Mapping[str, Sequence[type]] | None = None) -> ctypes.CDLL:
     """Compile `source` (C, AVX-512) into the kernel cache unless it is there, load it and type
-    `symbol` (``argtypes``, default the linear kernels' signature; an int result). Raises
-    RuntimeError without a compiler or AVX-512, or when the compilation fails."""
+    `symbol` (``argtypes``, default the linear kernels' signature; an int result) and the other
+    symbols of `more` (name → argtypes). Raises RuntimeError without a compiler or AVX-512, or
+    when the compilation fails."""
     cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if cc is None:
         raise RuntimeError("no C compiler (cc / gcc) on PATH")
@@ -329,19 +396,22 @@ def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: 
                 raise RuntimeError(f"compiling the kernel failed: {proc.stderr.strip()[:500]}")
             os.replace(out, target)  # atomic: concurrent builders race harmlessly
     lib = ctypes.CDLL(str(target))
-    fn = getattr(lib, symbol)
-    fn.argtypes = _LINEAR_ARGTYPES if argtypes is None else list(argtypes)
-    fn.restype = ctypes.c_int
+    for name, types in {symbol: _LINEAR_ARGTYPES if argtypes is None else argtypes, **(more or {})}.items():
+        fn = getattr(lib, name)
+        fn.argtypes = list(types)
+        fn.restype = ctypes.c_int
     return lib
 
 
 class LazyKernel:
     """A C kernel built (`_build`) and loaded on first use, once per process (thread-safe).
     ``MOF_DISABLE_KERNEL`` or a failed build leaves it unavailable, with the reason kept: callers
-    then run their torch path. ``argtypes`` default to the linear kernels' signature."""
+    then run their torch path. ``argtypes`` default to the linear kernels' signature; `more`
+    types further symbols of the same source."""
 
-    def __init__(self, source: str, symbol: str, label: str, argtypes: Sequence[type] | None = None) -> None:
-        self.source, self.symbol, self.label, self.argtypes = source, symbol, label, argtypes
+    def __init__(self, source: str, symbol: str, label: str, argtypes: Sequence[type] | None = None,
+                 more: Mapping[str, Sequence[type]] | None = None) -> None:
+        self.source, self.symbol, self.label, self.argtypes, self.more = source, symbol, label, argtypes, more
         self._lock = threading.Lock()
         self._lib: ctypes.CDLL | None = None
         self._error: str | None = None
@@ -356,7 +426,7 @@ class LazyKernel:
                     self._error = "disabled by MOF_DISABLE_KERNEL"
                 else:
                     try:
-                        self._lib = _build(self.source, self.symbol, self.argtypes)
+                        self._lib = _build(self.source, self.symbol, self.argtypes, self.more)
                     except (RuntimeError, OSError) as exc:
                         self._error = str(exc)
         return self._lib
@@ -366,8 +436,9 @@ class LazyKernel:
         return (True, self.label) if self.library() is not None else (False, self._error or "unknown")
 
 
-_LINEAR = LazyKernel(_SOURCE, "mof_batched_linear", "avx512 kernel")
-_LINEAR_BF16 = LazyKernel(_SOURCE_BF16, "mof_batched_linear_bf16", "avx512 bf16-weight kernel")
+_LINEAR = LazyKernel(_SOURCE, "mof_batched_linear", "avx512 kernel", more={"mof_batched_conv1d": _CONV_ARGTYPES})
+_LINEAR_BF16 = LazyKernel(_SOURCE_BF16, "mof_batched_linear_bf16", "avx512 bf16-weight kernel",
+                          more={"mof_batched_conv1d_bf16": _CONV_ARGTYPES})
 
 
 def kernel_available_bf16() -> tuple[bool, str]:
@@ -387,6 +458,19 @@ def batched_linear_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
     return torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
 
 
+def _fp32_kernel_applies(n: int, k: int, x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether the fp32 kernel takes a product of n rows and reduction length k."""
+    return (n <= MAX_ROWS and k >= MIN_REDUCTION and x.device.type == "cpu" and x.dtype == torch.float32
+            and weight.dtype == torch.float32 and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)))
+
+
+def _bf16_kernel_applies(n: int, k: int, x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether the bf16-weight kernel takes a product of n rows and reduction length k."""
+    max_rows, min_reduction = bf16_kernel_limits()
+    return (n <= max_rows and k >= min_reduction and x.device.type == "cpu"
+            and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)))
+
+
 def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """Y (E, N, O) = X (E, N, K) W (E, O, K)ᵀ + b (E, O), with the streaming kernel when it applies.
 
@@ -400,11 +484,7 @@ def batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
                          f"{None if bias is None else tuple(bias.shape)} do not fit")
     if weight.dtype == torch.bfloat16:
         return _batched_linear_bf16(x, weight, bias)
-    use_kernel = (
-        n <= MAX_ROWS and k >= MIN_REDUCTION and x.device.type == "cpu" and x.dtype == torch.float32 and weight.dtype == torch.float32
-        and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
-    )
-    lib = _LINEAR.library() if use_kernel else None
+    lib = _LINEAR.library() if _fp32_kernel_applies(n, k, x, weight) else None
     if lib is None:
         return batched_linear_torch(x, weight, bias)
     x = x.contiguous()
@@ -428,12 +508,7 @@ def batched_linear_bf16_torch(x: torch.Tensor, weight: torch.Tensor, bias: torch
 
 def _batched_linear_bf16(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     e, n, k = x.shape
-    max_rows, min_reduction = bf16_kernel_limits()
-    use_kernel = (
-        n <= max_rows and k >= min_reduction and x.device.type == "cpu"
-        and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
-    )
-    lib = _LINEAR_BF16.library() if use_kernel else None
+    lib = _LINEAR_BF16.library() if _bf16_kernel_applies(n, k, x, weight) else None
     if lib is None:
         return batched_linear_bf16_torch(x, weight, bias)
     xf = x.to(torch.float32).contiguous()
@@ -444,4 +519,55 @@ def _batched_linear_bf16(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
     if lib.mof_batched_linear_bf16(xf.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
                                    e, n, weight.shape[1], k, torch.get_num_threads()) != 0:
         raise MemoryError(f"batched_linear (bf16 kernel): no memory for the permuted input ({e}×{n}×{k} fp32)")
+    return y
+
+
+def im2col(x: torch.Tensor, kernel: int, stride: int, padding: int) -> torch.Tensor:
+    """The im2col rows of a channels-last Conv1d input: x (E, B, T, C) → (E, B·T', C·κ) with
+    row (e, b, t) = [x_pad[e, b, t·s + j, c] at c·κ + j] (C-major, as a (O, C, κ) weight
+    flattens), x_pad zero-padded by `padding` steps each side, T' = (T + 2p − κ) / s + 1."""
+    e, b, t, c = x.shape
+    if kernel == 1 and stride == 1 and padding == 0:
+        return x.reshape(e, b * t, c)
+    xp = F.pad(x, (0, 0, padding, padding)) if padding else x
+    patches = xp.unfold(2, kernel, stride)  # (E, B, T', C, κ)
+    return patches.reshape(e, b * patches.shape[2], c * kernel)
+
+
+def batched_conv1d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                   kernel: int, stride: int, padding: int) -> torch.Tensor:
+    """E stacked Conv1d of channels-last inputs: x (E, B, T, C), weight (E, O, C·κ), bias (E, O)
+    → (E, B, T', O) = im2col(x) Wᵀ + b (`im2col`, `batched_linear`).
+
+    Where `batched_linear` would run a kernel on the im2col rows (fp32 or bf16 weights, the rows
+    are B·T'), the kernel builds the rows itself from the unpadded x (``mof_batched_conv1d``,
+    ``mof_batched_conv1d_bf16``, each row straight into the order its products read). The
+    products are the same, bit for bit; what is saved is torch's pad, unfold and copy per
+    convolution (a paper-config bf16 chunk, 2 threads: 786 → 703 ms, docs/policy.md)."""
+    e, b, t, c = x.shape
+    t_out = (t + 2 * padding - kernel) // stride + 1
+    if weight.shape[0] != e or weight.shape[2] != c * kernel or t_out < 1 or (bias is not None and bias.shape != weight.shape[:2]):
+        raise ValueError(f"batched_conv1d: x {tuple(x.shape)}, weight {tuple(weight.shape)}, kernel {kernel}, "
+                         f"stride {stride}, padding {padding} do not fit")
+    n, k, o = b * t_out, c * kernel, weight.shape[1]
+    fn = None
+    if not (kernel == 1 and stride == 1 and padding == 0):  # 1×1: the rows are x itself (a view)
+        if weight.dtype == torch.bfloat16 and _bf16_kernel_applies(n, k, x, weight):
+            lib = _LINEAR_BF16.library()
+            fn = None if lib is None else lib.mof_batched_conv1d_bf16
+            if bias is not None:
+                bias = bias.to(torch.bfloat16)
+        elif weight.dtype == torch.float32 and _fp32_kernel_applies(n, k, x, weight):
+            lib = _LINEAR.library()
+            fn = None if lib is None else lib.mof_batched_conv1d
+    if fn is None:
+        return batched_linear(im2col(x, kernel, stride, padding), weight, bias).view(e, b, t_out, -1)
+    xf = x.to(torch.float32).contiguous()
+    weight = weight.contiguous()
+    if bias is not None:
+        bias = bias.contiguous()
+    y = torch.empty((e, b, t_out, o), dtype=torch.float32)
+    if fn(xf.data_ptr(), weight.data_ptr(), 0 if bias is None else bias.data_ptr(), y.data_ptr(),
+          e, b, t, c, kernel, stride, padding, o, torch.get_num_threads()) != 0:
+        raise MemoryError(f"batched_conv1d (kernel): no memory for the im2col rows ({e}×{n}×{k} fp32)")
     return y

@@ -6,6 +6,7 @@ import pytest
 import torch
 from torch import nn
 
+from mof_core.models import batched as batched_module
 from mof_core.models import skinny_gemm
 from mof_core.models.batched import StackedDiT, StackedUnet1D, _ConvTranspose, _Source, loop_unet
 from mof_core.models.dit import DiTDenoiser
@@ -265,3 +266,71 @@ def test_stacked_dit_equals_loop_with_and_without_autograd() -> None:
     out = stacked(x, torch.tensor([3, 40]), c)
     out.square().mean().backward()
     assert all(n.blocks[1].mlp[2].weight.grad is not None and n.blocks[1].mlp[2].weight.grad.abs().sum() > 0 for n in nets)
+
+
+@pytest.mark.parametrize(("e", "b", "t", "c", "kernel", "stride", "padding"),
+                         [(4, 1, 16, 256, 5, 1, 2), (3, 2, 8, 19, 5, 1, 2), (2, 1, 16, 40, 3, 2, 1), (1, 3, 7, 33, 3, 2, 1),
+                          (2, 1, 4, 70, 5, 1, 2), (2, 2, 5, 16, 3, 1, 0), (1, 1, 1, 64, 5, 1, 2)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_conv_kernels_build_the_im2col_rows_themselves(e: int, b: int, t: int, c: int, kernel: int, stride: int, padding: int,
+                                                      dtype: torch.dtype, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the fused kernels read x unpadded and build each row (bf16: in its permuted order): the same
+    # products as the linear kernels on torch's im2col rows, bit for bit, and the convolution itself
+    for available, why in (skinny_gemm.kernel_available(), skinny_gemm.kernel_available_bf16()):
+        if not available:
+            pytest.skip(why)
+    _every_shape_through_the_kernels(monkeypatch)
+    g = torch.Generator().manual_seed(e * 100 + c)
+    x = torch.randn(e, b, t, c, generator=g)
+    w = torch.randn(e, 7, c * kernel, generator=g).to(dtype)
+    bias = torch.randn(e, 7, generator=g).to(dtype)
+    with torch.no_grad():
+        for bb in (bias, None):
+            fused = skinny_gemm.batched_conv1d(x, w, bb, kernel, stride, padding)
+            t_out = (t + 2 * padding - kernel) // stride + 1
+            rows = skinny_gemm.im2col(x, kernel, stride, padding)
+            assert fused.shape == (e, b, t_out, 7)
+            assert torch.equal(fused.reshape(e, b * t_out, 7), skinny_gemm.batched_linear(rows, w, bb))
+            for i in range(e):  # and it is the convolution: torch's Conv1d with the (bf16) weights in fp32
+                ref = torch.nn.functional.conv1d(x[i].transpose(1, 2), w[i].float().view(7, c, kernel),
+                                                 None if bb is None else bb[i].float(), stride, padding).transpose(1, 2)
+                assert (fused[i] - ref).abs().max() <= 1e-5 * (float(ref.abs().max()) + 1.0)
+    with pytest.raises(ValueError, match="do not fit"):
+        skinny_gemm.batched_conv1d(x, w[:, :, :-1], bias, kernel, stride, padding)
+
+
+def _every_shape_through_the_kernels(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(skinny_gemm, "bf16_kernel_limits", lambda: (64, 1))  # on any CPU
+    monkeypatch.setattr(skinny_gemm, "MAX_ROWS", 64)
+    monkeypatch.setattr(skinny_gemm, "MIN_REDUCTION", 1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_stacked_unet_is_unchanged_by_the_fused_convolution(dtype: torch.dtype, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the fused im2col changes where the rows are built, not one bit of the stacked U-Net's output
+    for available, why in (skinny_gemm.kernel_available(), skinny_gemm.kernel_available_bf16()):
+        if not available:
+            pytest.skip(why)
+    _every_shape_through_the_kernels(monkeypatch)
+    nets = experts()
+    stacked = StackedUnet1D(nets)
+    x, c = torch.randn(4, 1, 16, 20), torch.randn(4, 1, 24)
+    torch_rows = skinny_gemm.im2col
+    built_by_torch: list[tuple[int, int, int]] = []
+
+    def counted(x: torch.Tensor, kernel: int, stride: int, padding: int) -> torch.Tensor:
+        built_by_torch.append((kernel, stride, padding))
+        return torch_rows(x, kernel, stride, padding)
+
+    def unfused(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, kernel: int, stride: int, padding: int) -> torch.Tensor:
+        return skinny_gemm.batched_linear(torch_rows(x, kernel, stride, padding), w, b).view(x.shape[0], x.shape[1], -1, w.shape[1])
+
+    with torch.no_grad():
+        stacked.bind(dtype)
+        monkeypatch.setattr(skinny_gemm, "im2col", counted)
+        fused = stacked(x, 7, c)
+        # every convolution but the 1×1 ones (whose rows are x itself, a view) built its rows in the kernel
+        assert set(built_by_torch) == {(1, 1, 0)}
+        monkeypatch.setattr(batched_module, "batched_conv1d", unfused)
+        reference = stacked(x, 7, c)
+    assert torch.equal(fused, reference)
