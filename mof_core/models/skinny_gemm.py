@@ -24,6 +24,9 @@ runs on, so a home shared between machines must not hand one CPU's binary to ano
 can die with an illegal instruction). Without a compiler, without AVX-512, with autograd on, off the CPU,
 or outside N ≤ `MAX_ROWS`, K ≥ `MIN_REDUCTION`, `batched_linear` uses ``torch.baddbmm`` instead (same math);
 `kernel_available()` says which one runs.
+
+A stacked Conv1d (`batched_conv1d`) is the same product of its im2col rows; where a kernel runs
+it, the kernel builds those rows from the unpadded input itself (one C routine in both sources).
 """
 
 from __future__ import annotations
@@ -368,7 +371,7 @@ def kernel_cache_key(source: str, compiler_version: str, cpu: str | None = None)
 _LINEAR_ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_int]
 
 
-#: the bf16 convolution's: X, W, bias, Y, then E, B, T, C, kernel, stride, padding, O, then the thread count
+#: the convolution kernels' (fp32 and bf16): X, W, bias, Y, then E, B, T, C, kernel, stride, padding, O, then the thread count
 _CONV_ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 8 + [ctypes.c_int]
 
 
