@@ -11,6 +11,9 @@ controller_node:
     model_path: ""
     # Publish /wbc/status every n cycles (1: at the control rate).
     status_every_n_cycles: 1
+    # SCHED_FIFO priority (1-99) of the control thread where the process may use it (CAP_SYS_NICE
+    # or an rtprio limit), as a robot's control process runs; 0: normal scheduling. Refused: logged.
+    realtime_priority: 0
     scheduler:
       # Hold when the newest chunk is older than this (s); a chunk this old on arrival is refused.
       chunk_timeout_s: 5.0

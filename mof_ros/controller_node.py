@@ -33,7 +33,9 @@ for the simulator's whole wait, a real-time factor of 0.13-0.17 on a quiet machi
 arrives serialized (``raw=True``) and is refused by its byte size before it is deserialized: a
 40 MB chunk costs the time to take its bytes (one late cycle), not the 0.6 s of converting them.
 Python's garbage collector runs after each cycle's command is published, not inside a cycle
-(`mof_core.control.gc_policy.OutOfLoopCollector`).
+(`mof_core.control.gc_policy.OutOfLoopCollector`). ``realtime_priority:=N`` (1–99) puts that one
+thread under SCHED_FIFO where the process may (`mof_core.control.realtime`); refused, it logs why
+and runs on at normal priority.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ from mof_core.control.chunk import SUPPORTED_LAYOUTS, ns_to_seconds
 from mof_core.control.config import NODE_NAME, ControllerConfig
 from mof_core.control.controller import TRACKING, ControllerStatusData, WholeBodyController
 from mof_core.control.gc_policy import OutOfLoopCollector
+from mof_core.control.realtime import request_realtime, scheduling_policy
 from mof_ros import messages
 from mof_ros.parameters import declare_parameters, node_specs
 from mof_ros.runtime import run_node
@@ -107,6 +110,15 @@ class ControllerNode(Node):
             f"controller at {self.config.rate_hz:g} Hz, model {self.config.model_path or 'default'}, "
             f"guard {self.config.guard.force_limit_n:g} N / {self.config.guard.torque_limit_nm:g} N·m"
         )
+        # This thread runs the executor, so the control timer; DDS's threads exist already and
+        # keep normal scheduling (the policy is per thread, inherited only by new threads).
+        if self.config.realtime_priority:
+            refused = request_realtime(self.config.realtime_priority)
+            if refused:
+                self.get_logger().warn(f"realtime_priority: {refused}")
+            else:
+                policy, priority = scheduling_policy()
+                self.get_logger().info(f"control thread under {policy} priority {priority}")
 
     def _now(self) -> float:
         return ns_to_seconds(self.get_clock().now().nanoseconds)

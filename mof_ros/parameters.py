@@ -46,6 +46,7 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
     "controller_node": {
         "rate_hz": (1.0, 1000.0),
         "status_every_n_cycles": (1, 100000),
+        "realtime_priority": (0, 99),
         "scheduler.chunk_timeout_s": (0.001, 60.0),
         "scheduler.future_tolerance_s": (0.0, 10.0),
         "scheduler.max_action_dt_s": (0.001, 10.0),

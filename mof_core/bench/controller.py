@@ -36,8 +36,12 @@ from typing import cast
 
 import numpy as np
 
+from mof_core.control.realtime import leave_realtime, request_realtime
+
 #: p99 budget of one cycle (s), from the issue.
 BUDGET_P99_S = 0.5e-3
+#: the SCHED_FIFO priority of ``--realtime`` (controller_node's ``realtime_priority``)
+BENCH_PRIORITY = 10
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -310,15 +314,10 @@ def run(args: argparse.Namespace) -> int:
     blas_threads = set_blas_threads(args.threads)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)  # for child processes
-    realtime = False
-    realtime_error = ""
-    if args.realtime:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-            realtime = True
-        except (AttributeError, PermissionError, OSError) as exc:
-            realtime_error = f"SCHED_FIFO not permitted ({exc}): ran at normal priority"
-            print(f"mof bench controller: --realtime: {realtime_error}", file=sys.stderr)
+    realtime_error = request_realtime(BENCH_PRIORITY) if args.realtime else ""
+    realtime = bool(args.realtime) and not realtime_error
+    if realtime_error:
+        print(f"mof bench controller: --realtime: {realtime_error}", file=sys.stderr)
     if args.repeats < 1:
         raise SystemExit("mof bench controller: --repeats must be >= 1")
     runs: list[dict[str, object]] = []
@@ -338,7 +337,7 @@ def run(args: argparse.Namespace) -> int:
             reference = reference_workload(float(np.median(fastest)), args.cycles, args.warmup)
     finally:
         if realtime:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            leave_realtime()
     # the first run keeps the established fields; every run's figures and the tail come after
     result = runs[0]
     result["repeats"] = args.repeats

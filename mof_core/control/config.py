@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 from mof_core import robot_model
+from mof_core.control.realtime import check_priority
 
 #: The node name whose ``ros__parameters`` the YAML file holds.
 NODE_NAME = "controller_node"
@@ -345,6 +346,9 @@ class ControllerConfig:
     model_path: str = ""
     #: Publish /wbc/status every this many cycles (10 → 10 Hz at 100 Hz).
     status_every_n_cycles: int = 1
+    #: SCHED_FIFO priority of the control thread (1–99, where permitted); 0: normal scheduling
+    #: (`mof_core.control.realtime`).
+    realtime_priority: int = 0
     scheduler: SchedulerConfig = field(default_factory=SchedulerConfig)
     inputs: InputConfig = field(default_factory=InputConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -359,6 +363,7 @@ class ControllerConfig:
             raise ValueError(f"model_path must be a string, got {self.model_path!r}")
         if not isinstance(self.status_every_n_cycles, int) or self.status_every_n_cycles < 1:
             raise ValueError(f"status_every_n_cycles must be an integer >= 1, got {self.status_every_n_cycles!r}")
+        check_priority(self.realtime_priority)
 
     @property
     def dt(self) -> float:

@@ -347,6 +347,30 @@ def test_controller_node_refuses_a_bad_parameter(ros_env) -> None:  # type: igno
     assert "guard.force_limit_n" in proc.stdout + proc.stderr
 
 
+def test_realtime_priority_puts_the_control_thread_under_fifo_or_logs_why(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import os
+
+    logs = tmp_path / "logs"
+    with processes([executable("controller_node"), *CONTROLLER_CMD, "-p", "realtime_priority:=10"], env=ros_env,
+                   log_dir=logs) as procs:
+        wait_for_nodes(ros_domain_id, ["controller_node"], timeout=60)  # it answers the graph under FIFO too
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and "realtime_priority: " not in read_logs(logs) \
+                and "control thread under" not in read_logs(logs):
+            time.sleep(0.2)
+        text = read_logs(logs)
+        pid = procs[0].pid
+        tasks = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        policies = {t: os.sched_getscheduler(t) for t in tasks}
+        if "control thread under SCHED_FIFO priority 10" in text:
+            assert policies[pid] == os.SCHED_FIFO and os.sched_getparam(pid).sched_priority == 10, text
+            # DDS's threads, started before the request, keep normal scheduling
+            assert any(p == os.SCHED_OTHER for t, p in policies.items() if t != pid), policies
+        else:
+            assert "realtime_priority: SCHED_FIFO not permitted at priority 10" in text, text
+            assert policies[pid] == os.SCHED_OTHER
+
+
 def test_a_huge_chunk_is_refused_without_stalling_the_control_timer(ros_env, ros_domain_id, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """A 40 MB ActionChunk (10 M float32 actions) arrives while the node tracks: it is refused by
     its size before any conversion, and the 100 Hz timer keeps publishing, counted in the sim time
