@@ -58,7 +58,7 @@ from mof_core.control.chunk import SUPPORTED_LAYOUTS, ns_to_seconds
 from mof_core.control.config import NODE_NAME, ControllerConfig
 from mof_core.control.controller import TRACKING, ControllerStatusData, WholeBodyController
 from mof_core.control.gc_policy import OutOfLoopCollector
-from mof_core.control.realtime import request_realtime, scheduling_policy
+from mof_core.control.realtime import request_realtime
 from mof_ros import messages
 from mof_ros.parameters import declare_parameters, node_specs
 from mof_ros.runtime import run_node
@@ -116,9 +116,8 @@ class ControllerNode(Node):
             refused = request_realtime(self.config.realtime_priority)
             if refused:
                 self.get_logger().warn(f"realtime_priority: {refused}")
-            else:
-                policy, priority = scheduling_policy()
-                self.get_logger().info(f"control thread under {policy} priority {priority}")
+            else:  # "" means read back as SCHED_FIFO at that priority
+                self.get_logger().info(f"control thread under SCHED_FIFO priority {self.config.realtime_priority}")
 
     def _now(self) -> float:
         return ns_to_seconds(self.get_clock().now().nanoseconds)

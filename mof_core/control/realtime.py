@@ -51,8 +51,9 @@ def request_realtime(priority: int) -> str:
     except (PermissionError, OSError) as exc:
         return (f"SCHED_FIFO not permitted at priority {priority} ({exc}): running at normal priority "
                 "(grant CAP_SYS_NICE or an rtprio limit)")
-    if os.sched_getscheduler(0) != os.SCHED_FIFO or os.sched_getparam(0).sched_priority != priority:  # read back
-        return f"SCHED_FIFO priority {priority} requested but the thread reads back {scheduling_policy()}"
+    read_back = scheduling_policy()
+    if read_back != ("SCHED_FIFO", priority):
+        return f"SCHED_FIFO priority {priority} requested but the thread reads back {read_back}"
     return ""
 
 

@@ -40,7 +40,7 @@ def test_a_request_puts_the_thread_under_fifo_or_says_why_and_changes_nothing() 
         before = scheduling_policy()
         reason = request_realtime(7)
         after = scheduling_policy()
-        # a thread started now inherits the policy; one of the others does not change
+        # a thread started after the request inherits its policy
         seen = {}
         t = threading.Thread(target=lambda: seen.update(child=scheduling_policy())); t.start(); t.join()
         leave_realtime()
