@@ -73,7 +73,8 @@ def modulation_amplitude(episodes: Sequence[RouterEpisode], n_bins: int = N_PROG
 
 @dataclass(frozen=True)
 class SpearmanResult:
-    """Spearman's ρ of the amplitude vs the advantage over ``tasks`` (n of them), its two-sided p."""
+    """Spearman's ρ of the amplitude vs the advantage over ``tasks`` (n of them), its two-sided p
+    (exact up to `EXACT_P_MAX_TASKS` tasks)."""
 
     rho: float
     p_value: float
@@ -99,7 +100,28 @@ def spearman_amplitude_vs_advantage(
         if np.all(v == v[0]):
             raise ValueError(f"every task has the same {name} ({v[0]}): the rank correlation is undefined")
     res = spearmanr(x, y)
-    return SpearmanResult(float(res.statistic), float(res.pvalue), len(tasks), tasks)
+    rho = float(res.statistic)
+    p_value = exact_spearman_p(x, y, rho) if len(tasks) <= EXACT_P_MAX_TASKS else float(res.pvalue)
+    return SpearmanResult(rho, p_value, len(tasks), tasks)
+
+
+#: up to this many tasks ρ's p-value is exact (all n! pairings; 9! = 362 880), beyond it scipy's
+#: t approximation, which for a handful of tasks is far too small (n = 3, ρ = ±1: 0 against 1/3).
+EXACT_P_MAX_TASKS = 9
+
+
+def exact_spearman_p(x: np.ndarray, y: np.ndarray, rho: float) -> float:
+    """Two-sided permutation p of Spearman's ρ: the fraction of the n! pairings of the two rank
+    vectors whose |ρ| is at least the observed |ρ| (ties keep their average ranks)."""
+    from itertools import permutations
+
+    from scipy.stats import rankdata
+
+    rx, ry = rankdata(x), rankdata(y)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    orders = np.asarray(list(permutations(range(len(ry)))), dtype=np.int64)
+    rhos = (ry[orders] @ rx) / np.sqrt((rx @ rx) * (ry @ ry))
+    return float(np.mean(np.abs(rhos) >= abs(rho) - 1e-12))
 
 
 def plot_amplitude_vs_advantage(

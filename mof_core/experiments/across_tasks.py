@@ -12,8 +12,10 @@ Each experiment directory is one task's `mof experiment`. It is merged first
 * the modulation amplitude of MoF-MoE's router over its evaluation rollouts
   (`mof_core.analysis.router_modulation.modulation_amplitude`, 10 progress bins).
 
-A task whose experiment has no finished ``mof_moe`` cell, no single-frame DP, or router weights that
-fill fewer than two progress bins is listed with the reason and left out of ρ. Spearman's ρ over
+A task whose experiment has no finished ``mof_moe`` cell, no single-frame DP, MoF-MoE and the
+oracle frame both at 0 % (or both at 100 %: `closed_loop.both_at_bound`, an advantage of 0 that
+no episode could have moved), or router weights that fill fewer than two progress bins is listed
+with the reason and left out of ρ. Spearman's ρ over
 the remaining tasks (`spearman_amplitude_vs_advantage`) needs at least 3 of them, with neither
 axis constant; otherwise ``spearman`` holds the reason instead. Writes ``DIR/across.json`` and,
 with at least one usable task, the scatter ``DIR/router_modulation.png``.
@@ -27,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from mof_core.analysis.router_modulation import plot_amplitude_vs_advantage, spearman_amplitude_vs_advantage
-from mof_core.experiments.closed_loop import ROUTER_VARIANT, _write_json, merge
+from mof_core.experiments.closed_loop import ROUTER_VARIANT, _write_json, both_at_bound, merge
 
 ACROSS_FILE = "across.json"
 ACROSS_PLOT = "router_modulation.png"
@@ -48,6 +50,8 @@ def task_row(results: dict[str, Any], directory: str | Path) -> dict[str, Any]:
         row["excluded"] = f"no finished {ROUTER_VARIANT} cell"
     elif results["oracle_frame"] is None:
         row["excluded"] = "no single-frame DP (dp_<frame>) cell: no oracle frame"
+    elif bound := both_at_bound(moe, variants[results["oracle_frame"]]):
+        row["excluded"] = f"{ROUTER_VARIANT} and the oracle frame {bound}: no advantage to rank"
     elif row["amplitude"] is None:
         row["excluded"] = f"no router amplitude: {router.get('error', 'no router analysis')}"
     else:

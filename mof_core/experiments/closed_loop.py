@@ -545,6 +545,9 @@ def annotate_comparisons(variants: dict[str, dict[str, Any]]) -> dict[str, Any]:
 #: (≈ 95 % two-sided for a normal estimate); otherwise the claim is "not resolved".
 CLAIM_SE = 2.0
 
+#: the verdict of a comparison whose two variants are `both_at_bound`
+NOT_TESTED = "not tested"
+
 #: The paper's figures for each claim (its sim benchmark averages, points; Tables 1–3).
 PAPER_FIGURES = {
     "Q1": "15.0 (oracle 63.8 vs worst 48.8)",
@@ -564,6 +567,16 @@ def _verdict(delta: float, sem: float) -> str:
     return "not resolved"
 
 
+def both_at_bound(a: dict[str, Any], b: dict[str, Any]) -> str | None:
+    """"both at 0 %" / "both at 100 %" where two variants failed (or solved) every rollout, else
+    None. Such a pair has Δ = 0 with an SE of 0 (no episode varies), which says nothing about
+    either claim: the task does not separate them at this scale, so their comparison is not a test."""
+    for bound, name in ((0.0, "0 %"), (1.0, "100 %")):
+        if a["success_rate"] == bound and b["success_rate"] == bound:
+            return f"both at {name}"
+    return None
+
+
 def paper_claims(variants: dict[str, dict[str, Any]], oracle: str | None, worst: str | None) -> list[dict[str, Any]]:
     """The paper's claims checked on the merged variants (after `annotate_comparisons` filled
     ``delta_to_oracle`` / ``delta_to_base``; fractions, 0.05 = 5 points), each with Δ ± SE, a verdict by the `CLAIM_SE` rule and the paper's figure:
@@ -574,29 +587,38 @@ def paper_claims(variants: dict[str, dict[str, Any]], oracle: str | None, worst:
     * Q3, the authors' Gram-Schmidt projection (``+ortho_proj``) hurts: Δ to the base negative;
     * the other ablations of Table 3 present (``+no_aux``, ``+aux_mean``, ``+without_<frame>``,
       ``+canonical_<frame>``): Δ to the base with its verdict (the paper: −8.0, −6.2 for its best
-      frame, within ±2.5)."""
+      frame, within ±2.5).
+
+    A comparison of two variants `both_at_bound` (every rollout of both failed, or every one
+    succeeded) gets the verdict "not tested" with ``bound`` saying which: it neither holds nor
+    fails."""
     claims: list[dict[str, Any]] = []
     if oracle is not None and worst is not None and worst != oracle:
         o, w = variants[oracle], variants[worst]
         delta, sem = o["success_rate"] - w["success_rate"], math.hypot(comparison_sem(o), comparison_sem(w))
-        verdict = _verdict(delta, sem)
+        bound = both_at_bound(o, w)
+        verdict = NOT_TESTED if bound else _verdict(delta, sem)
         claims.append({"claim": "Q1", "what": f"the action frame matters: oracle {oracle} − worst {worst}",
-                       "delta": delta, "delta_sem": sem, "verdict": verdict,
+                       "delta": delta, "delta_sem": sem, "verdict": verdict, "bound": bound,
                        "holds": verdict == "positive", "paper": PAPER_FIGURES["Q1"]})
     for name in ("mof_moe", "mof_ensemble"):
         v = variants.get(name)
         if v is not None and "delta_to_oracle" in v and oracle is not None:
-            verdict = _verdict(v["delta_to_oracle"], v["delta_to_oracle_sem"])
+            bound = both_at_bound(v, variants[oracle])
+            verdict = NOT_TESTED if bound else _verdict(v["delta_to_oracle"], v["delta_to_oracle_sem"])
             claims.append({"claim": "Q2", "what": f"{name} matches or beats the oracle frame ({oracle})",
                            "variant": name, "delta": v["delta_to_oracle"], "delta_sem": v["delta_to_oracle_sem"],
-                           "verdict": verdict, "holds": verdict != "negative", "beats": verdict == "positive",
+                           "verdict": verdict, "bound": bound, "holds": verdict not in ("negative", NOT_TESTED),
+                           "beats": verdict == "positive",
                            "paper": PAPER_FIGURES[f"Q2:{name}"]})
     for name, v in variants.items():
         if "delta_to_base" not in v:
             continue
         modifier = name.rpartition("+")[2]
-        verdict = _verdict(v["delta_to_base"], v["delta_to_base_sem"])
-        row = {"variant": name, "delta": v["delta_to_base"], "delta_sem": v["delta_to_base_sem"], "verdict": verdict}
+        bound = both_at_bound(v, variants[v["ablation_of"]])
+        verdict = NOT_TESTED if bound else _verdict(v["delta_to_base"], v["delta_to_base_sem"])
+        row = {"variant": name, "delta": v["delta_to_base"], "delta_sem": v["delta_to_base_sem"], "verdict": verdict,
+               "bound": bound}
         if modifier == "ortho_proj":
             claims.append({"claim": "Q3", "what": f"the Gram-Schmidt projection hurts {v['ablation_of']}", **row,
                            "holds": verdict == "negative", "paper": PAPER_FIGURES.get(f"Q3:{name}", "")})
@@ -612,7 +634,10 @@ def format_claims(claims: list[dict[str, Any]]) -> list[str]:
     lines = []
     for c in claims:
         figure = f"{_points(c['delta'], signed=True)} ± {_points(c['delta_sem'])} points"
-        if c["claim"] == "ablation":
+        if c.get("bound"):  # no rollout of either varies: Δ = 0 ± 0 is no evidence either way
+            head = f"- {'**' + c['claim'] + '**, ' if c['claim'] != 'ablation' else ''}{c['what']}: {c['bound']}: " \
+                   f"**not tested** (the task does not separate them at this scale)"
+        elif c["claim"] == "ablation":
             head = f"- {c['what']}: {figure}, {c['verdict']}"
         else:
             # a difference inside the errors neither shows the claim nor refutes it

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from scipy.stats import rankdata
+from scipy.stats import permutation_test, rankdata, spearmanr
 
 from mof_core.analysis.router_modulation import (
     binned_router_weights,
@@ -143,6 +143,26 @@ def test_spearman_is_the_rank_correlation() -> None:
         spearman_amplitude_vs_advantage({"a": 0.1, "b": 0.2}, {"a": 1.0, "b": 2.0})
     with pytest.raises(ValueError, match="same advantage"):
         spearman_amplitude_vs_advantage(amp, dict.fromkeys(amp, 0.1))
+
+
+def test_spearmans_p_is_exact_for_a_handful_of_tasks() -> None:
+    """Three tasks in perfect order: 2 of the 3! pairings reach |ρ| = 1, so p = 1/3, where the t
+    approximation gives 0; four in order, 2 of 24; the paper's n = 9 is still exact, beyond it the
+    t approximation."""
+    three = spearman_amplitude_vs_advantage({"a": 0.1, "b": 0.2, "c": 0.3}, {"a": 3.0, "b": 2.0, "c": 1.0})
+    assert three.rho == pytest.approx(-1.0) and three.p_value == pytest.approx(1 / 3)
+    four = spearman_amplitude_vs_advantage(dict(zip("abcd", (1, 2, 3, 4))), dict(zip("abcd", (1, 2, 3, 4))))
+    assert four.p_value == pytest.approx(2 / 24)
+    rng = np.random.default_rng(3)
+    x, y = rng.random(6), rng.random(6)
+    r = spearman_amplitude_vs_advantage(dict(zip("abcdef", x)), dict(zip("abcdef", y)))
+    ref = permutation_test((x,), lambda a: spearmanr(a, y).statistic, permutation_type="pairings",
+                           n_resamples=np.inf, alternative="two-sided")
+    assert r.p_value == pytest.approx(float(ref.pvalue), abs=1e-9)
+    many = {str(i): float(v) for i, v in enumerate(rng.random(12))}
+    adv = {k: v + 0.3 * rng.random() for k, v in many.items()}
+    assert spearman_amplitude_vs_advantage(many, adv).p_value == pytest.approx(
+        spearmanr(list(many.values()), list(adv.values())).pvalue)
 
 
 def test_report_writes_the_plots_and_the_numbers(tmp_path) -> None:

@@ -66,7 +66,8 @@ def test_the_amplitude_is_correlated_with_the_advantage_across_tasks(tmp_path: P
     assert amplitudes[1] < amplitudes[0] < amplitudes[2]  # the swing sets the amplitude's order
     expected = spearmanr(amplitudes, [0.1, -0.05, 0.2])
     assert result["spearman"]["rho"] == pytest.approx(1.0) == pytest.approx(float(expected.statistic))
-    assert result["spearman"]["n"] == 3 and result["spearman"]["p_value"] == pytest.approx(float(expected.pvalue))
+    # three tasks in order: 2 of the 3! pairings are as extreme (the t approximation would say 0)
+    assert result["spearman"]["n"] == 3 and result["spearman"]["p_value"] == pytest.approx(1 / 3)
     assert json.loads((tmp_path / "across" / "across.json").read_text()) == json.loads(json.dumps(result))
     assert (tmp_path / "across" / "router_modulation.png").read_bytes().startswith(b"\x89PNG")
     text = format_across(result)
@@ -96,6 +97,11 @@ def test_a_task_without_what_rho_needs_is_listed_with_the_reason(tmp_path: Path,
     assert "no finished mof_moe cell" in excluded["serving"] and "no oracle frame" in excluded["pouring"]
     assert "rho" not in result["spearman"] and "at least 3 tasks" in result["spearman"]["error"]
     assert "No Spearman ρ: a rank correlation needs at least 3 tasks" in format_across(result)
+    # a task that no variant solves: MoF-MoE and its oracle at 0 % give an advantage of 0 ± 0
+    floor = across_tasks([*dirs[:1], _experiment(tmp_path / "floor", "pouring", {"dp_left": 0.0, "mof_moe": 0.0}, 0.3, 3)],
+                         tmp_path / "across_floor")
+    assert floor["tasks"][1]["excluded"] == "mof_moe and the oracle frame both at 0 %: no advantage to rank"
+    assert floor["tasks"][1]["amplitude"] > 0  # excluded for its advantage, not for a missing router
     # one experiment per task, and --across alone
     with pytest.raises(ValueError, match="same task"):
         across_tasks([dirs[0], dirs[0]], tmp_path / "again")

@@ -27,6 +27,7 @@ from mof_core.experiments.closed_loop import (
     ExperimentSettings,
     ablation_comparison,
     annotate_comparisons,
+    both_at_bound,
     cell_dir,
     comparison_sem,
     format_claims,
@@ -270,6 +271,30 @@ def test_the_papers_claims_are_judged_by_their_standard_errors() -> None:
     variants["mof_moe"].update(delta_to_oracle=-0.20, delta_to_oracle_sem=0.05)
     worse = [c for c in paper_claims(variants, "dp_base", "dp_base_rel") if c.get("variant") == "mof_moe" and c["claim"] == "Q2"]
     assert worse[0]["verdict"] == "negative" and not worse[0]["holds"]
+
+
+def test_a_comparison_of_two_variants_at_0_or_100_percent_is_not_a_test() -> None:
+    """Every rollout of both failed (or both succeeded): Δ = 0 ± 0, which neither holds nor fails
+    a claim (a task too hard at this scale would otherwise "hold" Q2 within the errors)."""
+    variants = {k: {"success_rate": m, "success_rate_sem": 0.0} for k, m in {
+        "dp_base": 0.0, "dp_left": 0.0, "mof_moe": 0.0, "mof_ensemble": 0.05, "mof_moe+ortho_proj": 0.0,
+        "mof_moe+no_aux": 1.0, "mof_ensemble+ortho_proj": 0.0}.items()}
+    comparison = annotate_comparisons(variants)
+    claims = {(c["claim"], c.get("variant")): c for c in paper_claims(variants, "dp_base", "dp_left")}
+    assert [both_at_bound(variants["mof_moe"], variants["dp_base"]), both_at_bound(variants["mof_moe"], variants["mof_ensemble"])] == \
+        ["both at 0 %", None]
+    assert both_at_bound({"success_rate": 1.0}, {"success_rate": 1.0}) == "both at 100 %"
+    for key in (("Q1", None), ("Q2", "mof_moe"), ("Q3", "mof_moe+ortho_proj")):
+        assert claims[key]["verdict"] == "not tested" and not claims[key]["holds"] and claims[key]["bound"] == "both at 0 %"
+    assert not claims[("Q2", "mof_moe")]["beats"]
+    # one side off the bound: an ordinary comparison (an SE of 0 with Δ ≠ 0 counts)
+    assert claims[("Q2", "mof_ensemble")]["verdict"] == "positive" and claims[("Q2", "mof_ensemble")]["bound"] is None
+    assert claims[("Q3", "mof_ensemble+ortho_proj")]["verdict"] == "negative"
+    assert claims[("ablation", "mof_moe+no_aux")]["verdict"] == "positive"
+    text = "\n".join(format_claims(list(claims.values())))
+    assert "- **Q2**, mof_moe matches or beats the oracle frame (dp_base): both at 0 %: **not tested**" in text
+    assert "holds" not in text.split("mof_moe matches")[1].split("\n")[0]
+    assert comparison["oracle"] in ("dp_base", "dp_left")
 
 
 def test_merge_means_and_standard_errors_over_seeds(tmp_path: Path) -> None:
