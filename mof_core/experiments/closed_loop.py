@@ -577,6 +577,13 @@ def both_at_bound(a: dict[str, Any], b: dict[str, Any]) -> str | None:
     return None
 
 
+def _judged(a: dict[str, Any], b: dict[str, Any], delta: float, sem: float) -> tuple[str, str | None]:
+    """(verdict, bound) of variant ``a`` against ``b`` with Δ ± SE: `NOT_TESTED` and which bound
+    where the two are `both_at_bound`, else the `CLAIM_SE` rule's verdict and None."""
+    bound = both_at_bound(a, b)
+    return (NOT_TESTED, bound) if bound else (_verdict(delta, sem), None)
+
+
 def paper_claims(variants: dict[str, dict[str, Any]], oracle: str | None, worst: str | None) -> list[dict[str, Any]]:
     """The paper's claims checked on the merged variants (after `annotate_comparisons` filled
     ``delta_to_oracle`` / ``delta_to_base``; fractions, 0.05 = 5 points), each with Δ ± SE, a verdict by the `CLAIM_SE` rule and the paper's figure:
@@ -596,16 +603,14 @@ def paper_claims(variants: dict[str, dict[str, Any]], oracle: str | None, worst:
     if oracle is not None and worst is not None and worst != oracle:
         o, w = variants[oracle], variants[worst]
         delta, sem = o["success_rate"] - w["success_rate"], math.hypot(comparison_sem(o), comparison_sem(w))
-        bound = both_at_bound(o, w)
-        verdict = NOT_TESTED if bound else _verdict(delta, sem)
+        verdict, bound = _judged(o, w, delta, sem)
         claims.append({"claim": "Q1", "what": f"the action frame matters: oracle {oracle} − worst {worst}",
                        "delta": delta, "delta_sem": sem, "verdict": verdict, "bound": bound,
                        "holds": verdict == "positive", "paper": PAPER_FIGURES["Q1"]})
     for name in ("mof_moe", "mof_ensemble"):
         v = variants.get(name)
         if v is not None and "delta_to_oracle" in v and oracle is not None:
-            bound = both_at_bound(v, variants[oracle])
-            verdict = NOT_TESTED if bound else _verdict(v["delta_to_oracle"], v["delta_to_oracle_sem"])
+            verdict, bound = _judged(v, variants[oracle], v["delta_to_oracle"], v["delta_to_oracle_sem"])
             claims.append({"claim": "Q2", "what": f"{name} matches or beats the oracle frame ({oracle})",
                            "variant": name, "delta": v["delta_to_oracle"], "delta_sem": v["delta_to_oracle_sem"],
                            "verdict": verdict, "bound": bound, "holds": verdict not in ("negative", NOT_TESTED),
@@ -615,8 +620,7 @@ def paper_claims(variants: dict[str, dict[str, Any]], oracle: str | None, worst:
         if "delta_to_base" not in v:
             continue
         modifier = name.rpartition("+")[2]
-        bound = both_at_bound(v, variants[v["ablation_of"]])
-        verdict = NOT_TESTED if bound else _verdict(v["delta_to_base"], v["delta_to_base_sem"])
+        verdict, bound = _judged(v, variants[v["ablation_of"]], v["delta_to_base"], v["delta_to_base_sem"])
         row = {"variant": name, "delta": v["delta_to_base"], "delta_sem": v["delta_to_base_sem"], "verdict": verdict,
                "bound": bound}
         if modifier == "ortho_proj":
@@ -635,8 +639,8 @@ def format_claims(claims: list[dict[str, Any]]) -> list[str]:
     for c in claims:
         figure = f"{_points(c['delta'], signed=True)} ± {_points(c['delta_sem'])} points"
         if c.get("bound"):  # no rollout of either varies: Δ = 0 ± 0 is no evidence either way
-            head = f"- {'**' + c['claim'] + '**, ' if c['claim'] != 'ablation' else ''}{c['what']}: {c['bound']}: " \
-                   f"**not tested** (the task does not separate them at this scale)"
+            label = "" if c["claim"] == "ablation" else f"**{c['claim']}**, "
+            head = f"- {label}{c['what']}: {c['bound']}: **not tested** (the task does not separate them at this scale)"
         elif c["claim"] == "ablation":
             head = f"- {c['what']}: {figure}, {c['verdict']}"
         else:
