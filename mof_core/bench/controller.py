@@ -20,6 +20,12 @@ The loop runs as controller_node runs it: Python's garbage collector kept out of
 BLAS limited to ``--threads`` threads through the loaded OpenBLAS itself (numpy is imported
 before this module runs, so setting OPENBLAS_NUM_THREADS here would change nothing; the JSON
 reports the count OpenBLAS reads back).
+
+Which stretches were the machine's: ``--probe-us 50`` runs about 50 µs of constant work right
+after every cycle (outside the cycle's timing) and reports, per run, the probe's own p99 / median
+and `slow_window_correlation`: over windows of 100 cycles, the correlation between the fraction of
+slow cycles and the fraction of slow probes. A run whose tail comes from stretches where constant
+work slowed down as much has a correlation near 1; a tail of the cycle's own has none.
 """
 
 from __future__ import annotations
@@ -61,6 +67,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3,
                         help="runs of the same deterministic cycles (the per-cycle minimum over them is the code's own time)")
     parser.add_argument("--no-reference", action="store_true", help="skip the constant-work reference loop")
+    parser.add_argument(
+        "--probe-us",
+        type=float,
+        default=0.0,
+        help="after every cycle (untimed in the cycle), constant work of about this many µs, timed on its own: "
+        "whether the machine was slow in the same stretches as the cycle (0: off)",
+    )
     parser.add_argument(
         "--gc",
         choices=("outside", "auto"),
@@ -124,12 +137,16 @@ def run_benchmark(
     pause_every: int = 0,
     collector: str = "outside",
     keep_samples: bool = False,
+    probe_units: int = 0,
 ) -> dict[str, object]:
     """Run the benchmark; ``pause_every`` > 0 sleeps 1 ms (untimed) after that many cycles, which
     keeps a SCHED_FIFO loop under the kernel's real-time throttling (95 % of each second).
     ``collector``: "outside" (gc between cycles, untimed in ``cycle``, timed as ``gc_after_cycle``)
     or "auto" (CPython's automatic collection, wherever it lands). ``keep_samples``: the timed
-    cycles' wall-clock seconds under ``"cycle_samples_s"`` (an array, not JSON)."""
+    cycles' wall-clock seconds under ``"cycle_samples_s"`` (an array, not JSON). ``probe_units`` > 0:
+    that many `ConstantWork` units after every cycle (outside the cycle's timing), their statistics
+    under ``"probe"`` and their agreement with the cycle's slow stretches under
+    ``"slow_window_correlation"``."""
     import pinocchio as pin
     from tqdm import tqdm
 
@@ -187,6 +204,8 @@ def run_benchmark(
     gc_s: list[float] = []
     gc_in_cycle = np.zeros(total, dtype=bool)
     gc_running = [False]
+    probe_s = np.zeros(total)
+    probe = ConstantWork()
 
     def on_gc(phase: str, _info: dict[str, int]) -> None:
         if phase == "start" and gc_running[0]:
@@ -231,6 +250,8 @@ def run_benchmark(
         joints[n_act:] += dt * velocity[n_act:]
         v, w = drive.base_velocity(float(velocity[n_act]), float(velocity[n_act + 1]))
         base = base @ pin.exp6(pin.Motion(drive.twist_matrix @ np.array([v, w]) * dt)).homogeneous
+        if probe_units:
+            probe_s[n] = probe.timed(probe_units)
         t4 = time.perf_counter()
         if out_of_loop.after_cycle() >= 0:
             gc_s.append(time.perf_counter() - t4)
@@ -265,6 +286,9 @@ def run_benchmark(
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
     }
+    if probe_units:
+        result["probe"] = _stats(probe_s[timed]) | {"units": probe_units, "p99_over_median": tail_ratio(probe_s[timed])}
+        result["slow_window_correlation"] = slow_window_correlation(cycle_s[timed], probe_s[timed])
     if keep_samples:
         result["cycle_samples_s"] = cycle_s[timed].copy()
     return result
@@ -275,33 +299,74 @@ def tail_ratio(samples: np.ndarray) -> float:
     return round(float(np.percentile(samples, 99) / np.median(samples)), 3)
 
 
-def reference_workload(target_s: float, cycles: int, warmup: int = 200) -> tuple[np.ndarray, int]:
-    """Per-cycle wall-clock seconds of a constant workload whose median is about ``target_s``:
-    the same small numpy products and Python arithmetic every cycle (no branches, no input), so
-    its spread is the machine's (preemption, caches, the hypervisor), not the work's. Returns the
-    timed cycles and the number of work units per cycle."""
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(size=(22, 22)), rng.normal(size=(22, 12))
-    out = np.empty((22, 12))
+class ConstantWork:
+    """A unit of constant work: the same small numpy products and Python arithmetic every call (no
+    branches, no input), so the spread of its time is the machine's (preemption, caches, the
+    hypervisor), not the work's. ``calibrate(target_s)`` picks how many units take about
+    ``target_s``."""
 
-    def unit() -> float:
-        np.matmul(a, b, out=out)
-        np.maximum(out, 0.0, out=out)
-        return float(out[0, 0]) * 0.5 + 1.0
+    def __init__(self) -> None:
+        rng = np.random.default_rng(0)
+        self._a, self._b = rng.normal(size=(22, 22)), rng.normal(size=(22, 12))
+        self._out = np.empty((22, 12))
 
-    probe = 2000
-    start = time.perf_counter()
-    for _ in range(probe):
-        unit()
-    per_unit = (time.perf_counter() - start) / probe
-    units = max(1, round(target_s / per_unit))
-    samples = np.zeros(warmup + cycles)
-    for n in range(warmup + cycles):
+    def unit(self) -> float:
+        np.matmul(self._a, self._b, out=self._out)
+        np.maximum(self._out, 0.0, out=self._out)
+        return float(self._out[0, 0]) * 0.5 + 1.0
+
+    def calibrate(self, target_s: float, probe: int = 2000) -> int:
+        start = time.perf_counter()
+        for _ in range(probe):
+            self.unit()
+        return max(1, round(target_s / ((time.perf_counter() - start) / probe)))
+
+    def timed(self, units: int) -> float:
+        """Wall-clock seconds of ``units`` units."""
         t0 = time.perf_counter()
         for _ in range(units):
-            unit()
-        samples[n] = time.perf_counter() - t0
+            self.unit()
+        return time.perf_counter() - t0
+
+
+def reference_workload(target_s: float, cycles: int, warmup: int = 200) -> tuple[np.ndarray, int]:
+    """Per-cycle wall-clock seconds of `ConstantWork` whose median is about ``target_s``, run
+    after the benchmark's runs. Returns the timed cycles and the number of work units per cycle."""
+    work = ConstantWork()
+    units = work.calibrate(target_s)
+    samples = np.array([work.timed(units) for _ in range(warmup + cycles)])
     return samples[warmup:], units
+
+
+#: consecutive cycles per window of `slow_window_correlation` (1 s at 100 Hz)
+SLOW_WINDOW = 100
+#: a cycle slower than this factor times its series' median counts as slow
+SLOW_FACTOR = 1.5
+
+
+def slow_window_correlation(cycle_s: np.ndarray, probe_s: np.ndarray, window: int = SLOW_WINDOW,
+                            factor: float = SLOW_FACTOR) -> float | None:
+    """Pearson correlation, over windows of ``window`` consecutive cycles, between the fraction of
+    the cycle's samples above ``factor`` × its median and the same fraction of the probe's (the
+    constant work timed right after each cycle).
+
+    Near 1: the cycle was slow in the stretches where constant work was slow too, i.e. the
+    machine ran slower then (another tenant, the host's frequency), not the cycle's own work.
+    Near 0 with slow cycles: the cycle's slowness is its own. None where either series has no
+    slow windows at all (no variance to correlate)."""
+    if cycle_s.shape != probe_s.shape or cycle_s.ndim != 1:
+        raise ValueError(f"cycle and probe samples must be equal 1-D arrays, got {cycle_s.shape} and {probe_s.shape}")
+    if window < 2 or len(cycle_s) < 2 * window:
+        raise ValueError(f"need at least two windows of {window} samples, got {len(cycle_s)} samples")
+    n = len(cycle_s) // window * window
+
+    def fractions(x: np.ndarray) -> np.ndarray:
+        return (x[:n] > factor * np.median(x)).reshape(-1, window).mean(axis=1)
+
+    c, p = fractions(cycle_s), fractions(probe_s)
+    if c.std() == 0.0 or p.std() == 0.0:
+        return None
+    return round(float(np.corrcoef(c, p)[0, 1]), 3)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -320,13 +385,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"mof bench controller: --realtime: {realtime_error}", file=sys.stderr)
     if args.repeats < 1:
         raise SystemExit("mof bench controller: --repeats must be >= 1")
+    if not args.probe_us >= 0.0:
+        raise SystemExit("mof bench controller: --probe-us must be >= 0")
+    # calibrated before the runs, once, so that every run's probe is the same work
+    probe_units = ConstantWork().calibrate(args.probe_us * 1e-6) if args.probe_us > 0 else 0
     runs: list[dict[str, object]] = []
     reference: tuple[np.ndarray, int] | None = None
     try:
         for _ in range(args.repeats):
             runs.append(run_benchmark(
                 args.cycles, args.warmup, args.replan_period, args.radius, args.period, not args.json,
-                pause_every=20 if realtime else 0, collector=args.gc, keep_samples=True,
+                pause_every=20 if realtime else 0, collector=args.gc, keep_samples=True, probe_units=probe_units,
             ))  # fmt: skip
         samples = [cast(np.ndarray, r.pop("cycle_samples_s")) for r in runs]
         # the cycles are the same in every run: what is slow in all of them is the code's own
@@ -344,6 +413,8 @@ def run(args: argparse.Namespace) -> int:
     result["p99_over_median"] = tail_ratio(samples[0])
     result["runs"] = [
         {k: cast(dict[str, float], r["cycle"])[k] for k in ("median_us", "p99_us", "p999_us")} | {"p99_over_median": tail_ratio(x)}
+        | ({"probe_p99_over_median": cast(dict[str, float], r["probe"])["p99_over_median"],
+            "slow_window_correlation": r["slow_window_correlation"]} if "probe" in r else {})
         for r, x in zip(runs, samples)
     ]
     result["meets_tail"] = bool(all(
@@ -371,5 +442,8 @@ def run(args: argparse.Namespace) -> int:
             f"{'met' if result['meets_budget'] else 'MISSED'}); p99/median {result['p99_over_median']}"
             + (f", constant-work reference {result['reference_workload']['p99_over_median']}"  # type: ignore[index]
                if "reference_workload" in result else "")
+            + "".join(f"\nrun {i}: p99/median {r['p99_over_median']}, probe {r['probe_p99_over_median']}, "
+                      f"slow-window correlation {r['slow_window_correlation']}"
+                      for i, r in enumerate(cast(list[dict[str, object]], result["runs"]), 1) if "probe_p99_over_median" in r)
         )
     return 0

@@ -12,8 +12,10 @@ import subprocess
 import sys
 import weakref
 
+import numpy as np
 import pytest
 
+from mof_core.bench.controller import ConstantWork, slow_window_correlation
 from mof_core.control.gc_policy import OutOfLoopCollector
 
 
@@ -52,6 +54,53 @@ def test_repeats_report_each_run_the_per_cycle_minimum_and_a_constant_work_refer
     assert result["meets_tail"] == all(r["p99_us"] <= 500.0 and r["p99_over_median"] <= 2.0 for r in runs)
     single = _bench("--repeats", "1", "--no-reference")
     assert len(single["runs"]) == 1 and "cycle_min_over_repeats" not in single and "reference_workload" not in single  # type: ignore[arg-type]
+
+
+def test_probe_reports_per_run_its_tail_and_the_slow_window_correlation() -> None:
+    result = _bench("--cycles", "400", "--repeats", "2", "--no-reference", "--probe-us", "20")
+    probe = result["probe"]
+    assert isinstance(probe, dict) and probe["units"] >= 1 and probe["p99_over_median"] >= 1.0
+    runs = result["runs"]
+    assert isinstance(runs, list) and len(runs) == 2
+    for r in runs:
+        assert r["probe_p99_over_median"] >= 1.0
+        assert r["slow_window_correlation"] is None or -1.0 <= r["slow_window_correlation"] <= 1.0
+    assert "probe" not in _bench("--repeats", "1", "--no-reference")  # off by default
+    with pytest.raises(AssertionError, match="probe-us"):
+        _bench("--probe-us", "-1")
+
+
+def _phases(rng: np.random.Generator, slow_windows: list[int], n: int = 2000, window: int = 100) -> np.ndarray:
+    """Samples near 100 µs with machine noise, at half speed in the given windows."""
+    x = 100e-6 * (1.0 + 0.05 * rng.random(n))
+    for w in slow_windows:
+        x[w * window:(w + 1) * window] *= 2.0
+    return x
+
+
+def test_slow_window_correlation_tells_shared_slow_stretches_from_the_cycles_own() -> None:
+    rng = np.random.default_rng(0)
+    # the machine slow in windows 3, 4 and 11: both series slow there
+    assert slow_window_correlation(_phases(rng, [3, 4, 11]), _phases(rng, [3, 4, 11])) == pytest.approx(1.0)
+    # the cycle slow where the probe was not: its own slowness
+    assert slow_window_correlation(_phases(rng, [3, 4, 11]), _phases(rng, [7, 15])) < 0.0
+    # partly shared, with single slow cycles scattered (a probe hit by an interrupt)
+    cycle, probe = _phases(rng, [2, 9]), _phases(rng, [2])
+    probe[rng.choice(2000, 20, replace=False)] *= 3.0
+    assert 0.3 < slow_window_correlation(cycle, probe) < 0.95  # type: ignore[operator]
+    # nothing slow anywhere: nothing to correlate
+    assert slow_window_correlation(_phases(rng, []), _phases(rng, [5])) is None
+    with pytest.raises(ValueError, match="equal 1-D"):
+        slow_window_correlation(np.ones(300), np.ones(200))
+    with pytest.raises(ValueError, match="two windows"):
+        slow_window_correlation(np.ones(150), np.ones(150))
+
+
+def test_constant_work_calibrates_to_its_target() -> None:
+    work = ConstantWork()
+    assert work.unit() == work.unit()  # the same work, the same result
+    few, many = work.calibrate(1e-6), work.calibrate(1e-3)
+    assert few >= 1 and many > 10 * few
 
 
 def test_realtime_runs_or_says_why() -> None:
