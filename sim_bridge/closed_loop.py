@@ -161,6 +161,9 @@ class EpisodeResult:
     wall_s: float
     #: CPU seconds of this process for the episode (a loaded machine's wall time overstates it).
     cpu_s: float
+    #: At the first over-limit wrench, what the hand over the limit touched ("left: ee_finger_l1 –
+    #: mug_left 95.3 N", the largest first; `HandWrench.contacts`); empty if never over.
+    first_over_limit_contacts: list[str] = field(default_factory=list)
     #: (stamp, hand-over time) of every chunk, s from the episode's start.
     chunk_times: list[tuple[float, float]] = field(default_factory=list)
     router_weights: list[np.ndarray] = field(default_factory=list)
@@ -189,6 +192,8 @@ class EpisodeResult:
             "cpu_s": round(self.cpu_s, 3),
             "real_time_factor": round(self.duration_s / self.wall_s, 3) if self.wall_s > 0 else None,
         }
+        if self.first_over_limit_contacts:
+            out["first_over_limit_contacts"] = self.first_over_limit_contacts
         if self.refusals:
             out["refusals"] = self.refusals[:5]
         if self.router_weights:
@@ -422,6 +427,15 @@ class ClosedLoop:
                 controller.set_wrench(side, state.time, state.wrench[6 * k : 6 * k + 3], state.wrench[6 * k + 3 : 6 * k + 6])
         return peak_f, peak_t, wrench
 
+    def _over_limit_contacts(self, wrench: np.ndarray, force_limit: float, torque_limit: float) -> list[str]:
+        """What each hand over a limit touches, as ``EpisodeResult.first_over_limit_contacts``."""
+        out: list[str] = []
+        for k, side in enumerate(("left", "right")):
+            force, torque = np.linalg.norm(wrench[6 * k : 6 * k + 3]), np.linalg.norm(wrench[6 * k + 3 : 6 * k + 6])
+            if force > force_limit or torque > torque_limit:
+                out += [f"{side}: {hand} – {other} {f:.1f} N" for hand, other, f in self.env.wrench.contacts(self.env.data, side)[:4]]
+        return out
+
     def run_episode(self, seed: int) -> EpisodeResult:
         cfg, env, policy = self.config, self.env, self.policy
         wall0 = time.perf_counter()
@@ -453,6 +467,7 @@ class ClosedLoop:
         peak_f = peak_t = 0.0
         latched_at: float | None = None
         over_at: float | None = None
+        over_contacts: list[str] = []
         chunk_times: list[tuple[float, float]] = []
         guard = self.controller_config.guard
         guard_reason = ""
@@ -469,6 +484,7 @@ class ClosedLoop:
             peak_f, peak_t = max(peak_f, f), max(peak_t, tq)
             if over_at is None and (f > guard.force_limit_n or tq > guard.torque_limit_nm):
                 over_at = t - t_start
+                over_contacts = self._over_limit_contacts(wrench, guard.force_limit_n, guard.torque_limit_nm)
             # The runner is fed the cycles the next plan's window can pick from. A plan comes at
             # least replan_period after the last one (``due``) and its window reaches back
             # ``reach``, so a cycle earlier than last_stamp + replan_period − reach can never be
@@ -550,7 +566,8 @@ class ClosedLoop:
             peak_wrist_torque_nm=peak_t, base_travel_m=travel,
             base_displacement_m=float(np.linalg.norm(base_prev - base_first)), chunks=chunks, chunks_refused=refused,
             plans_refused=plan_errors, refusals=refusals, mean_latency_s=float(np.mean(latencies)) if latencies else 0.0,
-            wall_s=time.perf_counter() - wall0, cpu_s=time.process_time() - cpu0, chunk_times=chunk_times, router_weights=router, expert_names=experts, steps=steps,
+            wall_s=time.perf_counter() - wall0, cpu_s=time.process_time() - cpu0,
+            first_over_limit_contacts=over_contacts, chunk_times=chunk_times, router_weights=router, expert_names=experts, steps=steps,
         )  # fmt: skip
 
     def _record(

@@ -64,6 +64,24 @@ class HandWrench:
             out[6 * k : 6 * k + 3], out[6 * k + 3 : 6 * k + 6] = self._hand_wrench(data, side, body1, body2, frames, positions)
         return out
 
+    def contacts(self, data: mujoco.MjData, side: str) -> list[tuple[str, str, float]]:
+        """What the hand touches: (hand body, other body, |contact force| N summed over the pair's
+        contacts), the largest first. Says which part of the hand met what when the guard trips
+        (a closed finger landing on a mug, the palm on the table)."""
+        in_hand = self._in_hand[side]
+        geom_body = self.model.geom_bodyid
+        forces: dict[tuple[int, int], float] = {}
+        f6 = np.empty(6)
+        for i in range(data.ncon):
+            b1, b2 = int(geom_body[data.contact.geom1[i]]), int(geom_body[data.contact.geom2[i]])
+            if in_hand[b1] == in_hand[b2]:
+                continue
+            mujoco.mj_contactForce(self.model, data, i, f6)
+            pair = (b1, b2) if in_hand[b1] else (b2, b1)
+            forces[pair] = forces.get(pair, 0.0) + float(np.linalg.norm(f6[:3]))
+        ranked = sorted(forces.items(), key=lambda item: -item[1])
+        return [(self.model.body(h).name, self.model.body(o).name, f) for (h, o), f in ranked]
+
     def _hand_wrench(
         self, data: mujoco.MjData, side: str, body1: np.ndarray, body2: np.ndarray, frames: np.ndarray, positions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:

@@ -95,6 +95,11 @@ def test_the_guard_latches_in_the_cycle_of_the_first_over_limit_wrench(make_env)
     assert result.guard_latched and result.first_over_limit_s is not None and result.guard_latch_time_s is not None
     assert 0.0 <= result.guard_latch_time_s - result.first_over_limit_s <= CYCLE + 1e-9
     assert "right wrist" in result.guard_reason and not result.success
+    # what the right hand touched when it first went over: a right finger on the tray's right
+    # handle, which it drives down into the table (the left hand, under its limits, is not named)
+    contacts = result.first_over_limit_contacts
+    assert contacts and all(c.startswith("right: ee_finger_r") for c in contacts), contacts
+    assert "– tray_handle_right" in contacts[0] and result.to_dict()["first_over_limit_contacts"] == contacts
     # Latched: no chunk was planned after it (the loop stops asking; the controller holds).
     assert all(s <= result.guard_latch_time_s for s, _ in result.chunk_times)
 

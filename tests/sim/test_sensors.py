@@ -1,5 +1,6 @@
 """sim_bridge.sensors: the external hand wrench is zero in free space and carries the held
-object's weight once the hands lift it (gravity of the hands themselves excluded)."""
+object's weight once the hands lift it (gravity of the hands themselves excluded); the hand's
+contacts name what it touches and bound the wrench's force."""
 
 from __future__ import annotations
 
@@ -40,3 +41,26 @@ def test_both_hands_in_one_pass_equal_each_hand_alone(make_env) -> None:
         force, torque = env.wrench.compute(env.data, side)
         assert np.array_equal(both[6 * k : 6 * k + 3], force) and np.array_equal(both[6 * k + 3 : 6 * k + 6], torque)
     assert np.linalg.norm(both[:3]) > 1.0 and np.linalg.norm(both[6:9]) > 1.0  # the tray is held by both hands
+
+
+def test_contacts_name_what_the_hand_touches_and_bound_its_force(make_env) -> None:
+    env = make_env("lift_tray")
+    env.reset(seed=5)
+    assert env.wrench.contacts(env.data, "left") == [] and env.wrench.contacts(env.data, "right") == []  # free space
+    config = ClosedLoopConfig(action_dt=ACTION_DT, zero_latency=True, stop_on_success=False, stop_when_finished=True)
+    ClosedLoop("lift_tray", ScriptedPolicy("lift_tray", action_dt=ACTION_DT), config, env=env).run_episode(5)
+    tray = env.model.body("tray").id
+    for side in ("left", "right"):
+        contacts = env.wrench.contacts(env.data, side)
+        assert contacts, side
+        hand = {env.model.body(b).name for b in env.wrench.hands[side]}
+        # every pair is (a body of this hand, a body outside it), the largest force first
+        assert all(h in hand and o not in hand for h, o, _ in contacts)
+        forces = [f for _, _, f in contacts]
+        assert forces == sorted(forces, reverse=True) and all(f >= 0.0 for f in forces)
+        # holding the tray: what the hand touches is the tray's
+        others = {env.model.body(o).id for _, o, _ in contacts}
+        assert all(int(env.model.body_rootid[o]) == int(env.model.body_rootid[tray]) for o in others), contacts
+        # the net force is at most the sum of the contacts' magnitudes (and they do not all cancel)
+        force, _ = env.wrench.compute(env.data, side)
+        assert 1.0 < np.linalg.norm(force) <= sum(forces) + 1e-9
