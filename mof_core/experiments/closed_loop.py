@@ -456,7 +456,8 @@ def comparison_sem(variant: dict[str, Any]) -> float:
     comparison): the larger of its SE over training seeds and its SE over the held-out episodes
     (``episode_sem``, set by `merge` from the evaluation records; see the module docstring). With
     one seed the SE over seeds is 0 and the episodes' is all that is measured. A rate of 0 or 1
-    on every episode has an SE of 0 either way: it is only as certain as its n episodes say."""
+    on every episode has an SE of 0 either way: it is only as certain as its n episodes say, and
+    the table gives it `bound_limit`'s exact one-sided bound instead (comparisons keep the SE)."""
     return max(float(variant["success_rate_sem"]), float(variant.get("episode_sem", 0.0)))
 
 
@@ -487,6 +488,41 @@ def episode_sem(by_episode: dict[int, list[bool]]) -> float:
     n = len(q)
     mean = math.fsum(q) / n
     return math.sqrt(math.fsum((x - mean) ** 2 for x in q)) / n
+
+
+#: confidence of `bound_limit`'s one-sided bound
+BOUND_CONFIDENCE = 0.95
+
+
+def bound_limit(rate: float, rollouts: int, confidence: float = BOUND_CONFIDENCE) -> float | None:
+    """The exact one-sided bound on the true success rate where every one of ``rollouts``
+    rollouts failed (``rate`` 0) or succeeded (``rate`` 1); None for a rate in between.
+
+    There the SE is 0 (no rollout varies), which understates what n rollouts can tell. The
+    Clopper–Pearson bound is what they do say: 0 of n gives p ≤ 1 − (1 − c)^(1/n), the p at
+    which n failures in a row have probability 1 − c (≈ 3/n at c = 95 %, the rule of three);
+    n of n gives p ≥ (1 − c)^(1/n). The rollouts count as independent draws of one rate: with
+    training seeds whose rates differ the bound is optimistic, but every seed is at the bound here."""
+    if rollouts < 1:
+        raise ValueError(f"bound_limit needs at least one rollout, got {rollouts}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"bound_limit: confidence must be in (0, 1), got {confidence}")
+    if rate == 0.0:
+        return 1.0 - (1.0 - confidence) ** (1.0 / rollouts)
+    if rate == 1.0:
+        return (1.0 - confidence) ** (1.0 / rollouts)
+    return None
+
+
+def _bound_note(variant: dict[str, Any]) -> str:
+    """The table's "(≤ 4.9 %, 95 %)" after a rate of 0 (or "≥" after 1) over the variant's
+    rollouts (`bound_limit`); empty without evaluation records or for a rate in between."""
+    rollouts = variant.get("rollouts")
+    limit = bound_limit(variant["success_rate"], int(rollouts)) if rollouts else None
+    if limit is None:
+        return ""
+    sign = "≤" if variant["success_rate"] == 0.0 else "≥"
+    return f" ({sign} {_points(limit)}, {100 * BOUND_CONFIDENCE:.0f} %)"
 
 
 def _floor_note(is_floor: bool, seeds: int) -> str:
@@ -730,7 +766,8 @@ def format_table(results: dict[str, Any]) -> str:
     lines = [f"**{s['task']}**: closed-loop success (%), mean ± standard error over training seeds of the mean over "
              f"the last {s['last_k']} checkpoints × {s['episodes']} held-out episodes ({s['steps']} steps, "
              f"preset {s['preset']}), or the SE over the held-out episodes where that is larger "
-             "(marked episodes: the binomial SE for one seed). Δ oracle: difference to the oracle frame "
+             "(marked episodes: the binomial SE for one seed); at 0 % or 100 %, where that SE is 0, the exact "
+             f"one-sided {100 * BOUND_CONFIDENCE:.0f} % bound over all its rollouts in brackets. Δ oracle: difference to the oracle frame "
              f"({oracle or 'none: no dp_<frame> variant ran'}, the best single-frame DP chosen after the fact), "
              "points ± standard error. Δ ablated: an ablation (BASE+modifier) against BASE, points ± standard error.", "",
              "| variant | success (%) | Δ oracle (points) | Δ ablated (points) | seeds | per seed (%) |",
@@ -741,7 +778,7 @@ def format_table(results: dict[str, Any]) -> str:
     floored = {name for name, v in variants.items() if v.get("episode_sem", 0.0) > v["success_rate_sem"]}
     for name, v in variants.items():
         success = format_mean_sem(100 * v["success_rate"], 100 * comparison_sem(v), 1)
-        success += _floor_note(name in floored, len(v["seeds"]))
+        success += _floor_note(name in floored, len(v["seeds"])) + _bound_note(v)
         if name == oracle:
             delta = "oracle"
         elif "delta_to_oracle" in v:

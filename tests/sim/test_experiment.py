@@ -28,6 +28,7 @@ from mof_core.experiments.closed_loop import (
     ablation_comparison,
     annotate_comparisons,
     both_at_bound,
+    bound_limit,
     cell_dir,
     comparison_sem,
     format_claims,
@@ -108,7 +109,9 @@ def test_experiment_writes_results_table_chart_and_resumes(tmp_path: Path, capsy
             q += [e["success"] / 2 for e in saved["per_episode"]]
         se = float(np.sqrt(np.sum((q - q.mean()) ** 2)) / 2)
         assert results["variants"][name]["episode_sem"] == pytest.approx(se)
-        shown = f"| {100 * p:.1f} ± {100 * se:.1f}" + (" (episodes, 1 seed) |" if se > 0 else " |")
+        limit = bound_limit(p, 4)  # at 0 % or 100 % the exact bound over its 4 rollouts
+        bound = "" if limit is None else f" ({'≤' if p == 0 else '≥'} {100 * limit:.1f}, 95 %)"
+        shown = f"| {100 * p:.1f} ± {100 * se:.1f}" + (" (episodes, 1 seed)" if se > 0 else "") + bound + " |"
         assert shown in rows[name], rows[name]
     png = (out / "results.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 1000
@@ -418,6 +421,46 @@ def test_seeds_that_agree_are_floored_at_the_episodes_error(tmp_path: Path) -> N
     assert f"| mof_moe+no_aux | 95.0 ± {100 * no_aux:.1f} (episodes) |" in table
     assert "| dp_left | 70.0 ± 11.5 | oracle |" in table  # its own spread, not marked
     assert "vs mof_moe (episodes)" in table and "± 0.0" not in table
+
+
+@pytest.mark.parametrize("rollouts", [1, 3, 20, 60, 1000])
+def test_bound_limit_is_the_exact_clopper_pearson_bound_at_0_and_100_percent(rollouts: int) -> None:
+    from scipy.stats import beta, binom
+
+    upper, lower = bound_limit(0.0, rollouts), bound_limit(1.0, rollouts)
+    assert upper is not None and lower is not None
+    # Clopper–Pearson's one-sided bounds for 0 and for n successes of n: quantiles of Beta(1, n) and Beta(n, 1)
+    assert upper == pytest.approx(beta.ppf(0.95, 1, rollouts), rel=1e-9)
+    assert lower == pytest.approx(beta.ppf(0.05, rollouts, 1), rel=1e-9)
+    # at the bound, n failures (n successes) in a row have probability 5 %
+    assert binom.pmf(0, rollouts, upper) == pytest.approx(0.05) and binom.pmf(rollouts, rollouts, lower) == pytest.approx(0.05)
+    assert upper == pytest.approx(1.0 - lower)  # the two are mirror images
+    assert bound_limit(0.0, rollouts, confidence=0.99) > upper  # more confidence, a wider bound  # type: ignore[operator]
+    if rollouts >= 20:
+        assert upper == pytest.approx(3.0 / rollouts, rel=0.17)  # the rule of three
+
+
+def test_bound_limit_is_none_in_between_and_refuses_bad_arguments() -> None:
+    assert bound_limit(0.05, 20) is None and bound_limit(0.5, 60) is None
+    with pytest.raises(ValueError, match="at least one rollout"):
+        bound_limit(0.0, 0)
+    with pytest.raises(ValueError, match="confidence"):
+        bound_limit(0.0, 20, confidence=1.0)
+
+
+def test_the_table_gives_rates_at_0_and_100_percent_their_exact_bound(tmp_path: Path) -> None:
+    settings = ExperimentSettings(task="serving", variants=("dp_base", "dp_left", "mof_moe"), seeds=(0, 1, 2), preset="tiny")
+    (tmp_path / SETTINGS_FILE).write_text(json.dumps(settings.to_dict()))
+    outcomes = {"dp_base": [False] * 20, "dp_left": [True] * 20, "mof_moe": [i < 10 for i in range(20)]}
+    for name, successes in outcomes.items():
+        for seed in range(3):
+            _finished_cell(tmp_path, name, seed, successes)
+    table = format_table(merge(tmp_path))
+    # 0 of 60 rollouts: p ≤ 1 − 0.05^(1/60) = 4.9 %; 60 of 60: p ≥ 95.1 %; 50 %: no bound
+    assert "| dp_base | 0.0 ± 0.0 (≤ 4.9, 95 %) |" in table, table
+    assert "| dp_left | 100.0 ± 0.0 (≥ 95.1, 95 %) |" in table
+    assert "| mof_moe | 50.0 ± 11.2 (episodes) |" in table
+    assert "exact one-sided 95 % bound" in table
 
 
 def test_settings_refuse_what_cannot_run() -> None:
