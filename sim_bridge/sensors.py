@@ -68,19 +68,26 @@ class HandWrench:
         """What the hand touches: (hand body, other body, |contact force| N summed over the pair's
         contacts), the largest first. Says which part of the hand met what when the guard trips
         (a closed finger landing on a mug, the palm on the table)."""
-        in_hand = self._in_hand[side]
+        if data.ncon == 0:
+            return []
         geom_body = self.model.geom_bodyid
+        body1, body2 = geom_body[data.contact.geom1], geom_body[data.contact.geom2]
+        hand, first = self._hand_contacts(side, body1, body2)
         forces: dict[tuple[int, int], float] = {}
         f6 = np.empty(6)
-        for i in range(data.ncon):
-            b1, b2 = int(geom_body[data.contact.geom1[i]]), int(geom_body[data.contact.geom2[i]])
-            if in_hand[b1] == in_hand[b2]:
-                continue
+        for i, hand_is_first in zip(hand.tolist(), first[hand].tolist()):
             mujoco.mj_contactForce(self.model, data, i, f6)
-            pair = (b1, b2) if in_hand[b1] else (b2, b1)
+            pair = (int(body1[i]), int(body2[i])) if hand_is_first else (int(body2[i]), int(body1[i]))
             forces[pair] = forces.get(pair, 0.0) + float(np.linalg.norm(f6[:3]))
         ranked = sorted(forces.items(), key=lambda item: -item[1])
         return [(self.model.body(h).name, self.model.body(o).name, f) for (h, o), f in ranked]
+
+    def _hand_contacts(self, side: str, body1: np.ndarray, body2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(indices of the contacts between the hand and anything else, whether each contact's
+        geom1 is the hand's: over all contacts) for the contacts' bodies body1/body2."""
+        in_hand = self._in_hand[side]
+        first = in_hand[body1]
+        return np.flatnonzero(first != in_hand[body2]), first
 
     def _hand_wrench(
         self, data: mujoco.MjData, side: str, body1: np.ndarray, body2: np.ndarray, frames: np.ndarray, positions: np.ndarray
@@ -91,9 +98,7 @@ class HandWrench:
         site = self.sites[side]
         p_ee = data.site_xpos[site]
         rot = data.site_xmat[site].reshape(3, 3)
-        in_hand = self._in_hand[side]
-        first = in_hand[body1]
-        hand = np.flatnonzero(first != in_hand[body2])  # contacts between the hand and anything else
+        hand, first = self._hand_contacts(side, body1, body2)
         if len(hand) == 0:
             return rot.T @ np.zeros(3), rot.T @ np.zeros(3)
         f6 = np.empty((len(hand), 6))
