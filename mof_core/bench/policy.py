@@ -59,6 +59,7 @@ import torch
 from tqdm import tqdm
 
 from mof_core.frames import pose_to_vector
+from mof_core.models import fused_norm
 from mof_core.models.skinny_gemm import kernel_available, kernel_available_bf16
 from mof_core.normalizer import FrameNormalizer
 from mof_core.policy import build_policy, preset
@@ -319,6 +320,12 @@ def bench_config(name: str, repeats: int, warmup: int, batch: int, seed: int, wi
     return result
 
 
+def _backend(available: tuple[bool, str], fallback: str = "torch.baddbmm") -> str:
+    """A kernel's `available()` as the report's backend: its label, or the torch fallback and why not."""
+    ok, label = available
+    return label if ok else f"{fallback} ({label})"
+
+
 def run(args: argparse.Namespace) -> int:
     if args.repeats < 1 or args.warmup < 0 or args.threads < 1 or args.batch < 1:
         print("mof bench policy: --repeats, --threads and --batch must be ≥ 1, --warmup ≥ 0", file=sys.stderr)
@@ -333,8 +340,9 @@ def run(args: argparse.Namespace) -> int:
         "benchmark": "policy", "torch": torch.__version__, "threads": args.threads, "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(), "repeats": args.repeats, "configs": {}, "device": args.device,
         "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
-        "batched_linear_backend": "avx512 kernel" if kernel_available()[0] else f"torch.baddbmm ({kernel_available()[1]})",
-        "batched_linear_backend_bf16": "avx512 bf16-weight kernel" if kernel_available_bf16()[0] else f"torch.baddbmm ({kernel_available_bf16()[1]})",
+        "batched_linear_backend": _backend(kernel_available()),
+        "batched_linear_backend_bf16": _backend(kernel_available_bf16()),
+        "group_norm_mish_backend": _backend(fused_norm.kernel_available(), "torch operators"),
         # 1-minute load average before and after: other processes on a shared machine inflate
         # every figure (the per-operator overhead of the loop most)
         "load_average_before": round(os.getloadavg()[0], 2),

@@ -4,8 +4,8 @@ MoF evaluates E expert denoisers on the same step (eq. 1). Run one after another
 sequence of skinny matrix products (batch 1, horizon ≤ 32) whose cost is reading its weights;
 the loop also pays the per-operator overhead E times. Here the experts' weights are stacked
 along a leading expert axis and every layer becomes one batched product over that axis,
-Y_e = X_e W_eᵀ + b_e (`mof_core.models.skinny_gemm.batched_linear`: a streaming AVX-512 kernel
-for the skinny inference case, ``torch.baddbmm`` otherwise):
+Y_e = X_e W_eᵀ + b_e (`mof_core.models.skinny_gemm.batched_linear`: a streaming AVX-512 or
+AVX2 kernel for the skinny inference case, ``torch.baddbmm`` otherwise):
 
 * Conv1d (kernel κ, stride s, padding p) as im2col: y_e = unfold(x_e) W_eᵀ + b_e with
   W_e ∈ ℝ^{O×Cκ} and unfold(x_e) ∈ ℝ^{BT'×Cκ} (`skinny_gemm.batched_conv1d`: where a kernel

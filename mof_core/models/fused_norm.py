@@ -16,14 +16,15 @@ with G groups of C/G channels, per (e, b, g)
 
 the (e, b, g) groups split over the threads. eᶻ is Cephes' single-precision exponential
 (range reduction by ln 2 in two parts, a degree-5 polynomial, ``vscalefps``), relative error
-~1e-7; for z ≥ 20, Mish(z) = z to float precision and n would overflow, so z is returned. The
+~1e-7 (AVX2: 2ⁿ built in the exponent bits instead, the same values); for z ≥ 20, Mish(z) = z to
+float precision and n would overflow, so z is returned. The
 affine parameters may be fp32 or bf16 (the bf16 inference path stores them with the weights;
 bf16 is the upper half of an fp32, widened in registers). The result agrees with the torch
 operators to ~1e-6 (tests: `tests/core/test_fused_norm.py`).
 
 Built like the linear kernels (`skinny_gemm.LazyKernel`: compiled on first use, cached by
-source, compiler and CPU). Without it (no compiler or AVX-512, autograd on, off the CPU, not
-fp32) `group_norm_mish` runs the torch operators (`group_norm_mish_torch`, the reference).
+source, compiler and CPU, an AVX-512 and an AVX2 branch). Without it (no compiler, neither
+AVX-512F nor AVX2 with FMA, autograd on, off the CPU, not fp32) `group_norm_mish` runs the torch operators (`group_norm_mish_torch`, the reference).
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ _SOURCE = r"""
 #include <immintrin.h>
 #include <math.h>
 #include <stdint.h>
-
+""" + skinny_gemm.LANES_SOURCE + r"""
+#if defined(__AVX512F__)
 static inline __m512 exp512(__m512 x) {
     /* Cephes expf: x = n ln2 + r (ln2 in two parts), e^r by a degree-5 polynomial, times 2^n */
     x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0f)), _mm512_set1_ps(88.0f));
@@ -126,15 +128,117 @@ int mof_group_norm_mish(const float* x, float* y, const void* gamma, const void*
     }
     return 0;
 }
+#elif defined(__AVX2__) && defined(__FMA__)
+/* The same computation in 8-lane AVX2: masks are lane vectors (maskload / maskstore), 2ⁿ is
+   built in the exponent bits (n ∈ [−126, 127] after the clamp, so it equals vscalefps), and the
+   masked-off lanes of the variance pass are cleared by an and. */
+static inline __m256 exp256(__m256 x) {
+    x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.0f)), _mm256_set1_ps(88.0f));
+    __m256 n = _mm256_round_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)),
+                               _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), x);
+    r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.12194440e-4f), r);
+    __m256 p = _mm256_set1_ps(1.9875691500e-4f);
+    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.3981999507e-3f));
+    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(8.3334519073e-3f));
+    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(4.1665795894e-2f));
+    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.6666665459e-1f));
+    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(5.0000001201e-1f));
+    p = _mm256_fmadd_ps(p, _mm256_mul_ps(r, r), _mm256_add_ps(r, _mm256_set1_ps(1.0f)));
+    __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+    return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
+}
+
+static inline __m256 mish256(__m256 z) {
+    __m256 e = exp256(_mm256_min_ps(z, _mm256_set1_ps(20.0f)));
+    __m256 n = _mm256_mul_ps(e, _mm256_add_ps(e, _mm256_set1_ps(2.0f)));
+    __m256 y = _mm256_mul_ps(z, _mm256_div_ps(n, _mm256_add_ps(n, _mm256_set1_ps(2.0f))));
+    return _mm256_blendv_ps(y, z, _mm256_cmp_ps(z, _mm256_set1_ps(20.0f), _CMP_GE_OQ));
+}
+
+/* lanes [0, rem) set (rem ≥ 8: all) */
+static inline __m256i lane_mask(long rem) {
+    return _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(rem < 8 ? rem : 8)), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+}
+
+static inline __m256 load_param(const void* p, long i, int bf16, long rem, __m256i m) {
+    if (bf16) {
+        uint16_t v[8] = {0};
+        for (long l = 0; l < (rem < 8 ? rem : 8); l++) v[l] = ((const uint16_t*)p)[i + l];
+        return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i*)v)), 16));
+    }
+    return _mm256_maskload_ps((const float*)p + i, m);
+}
+
+static inline double hsum256d(__m256d v) {
+    __m128d s = _mm_add_pd(_mm256_castpd256_pd128(v), _mm256_extractf128_pd(v, 1));
+    return _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)));
+}
+
+int mof_group_norm_mish(const float* x, float* y, const void* gamma, const void* beta, int params_bf16,
+                        const float* film, long film_se, long film_sb, int film_scale,
+                        long E, long B, long T, long C, long G, float eps, int nthreads) {
+    long cg = C / G;
+    #pragma omp parallel for schedule(static) num_threads(nthreads)
+    for (long idx = 0; idx < E * B * G; idx++) {
+        long g = idx % G, eb = idx / G, e = eb / B, b = eb % B;
+        const float* xs = x + eb * T * C + g * cg;
+        float* ys = y + eb * T * C + g * cg;
+        __m256d lo = _mm256_setzero_pd(), hi = _mm256_setzero_pd();
+        for (long t = 0; t < T; t++)
+            for (long j = 0; j < cg; j += 8) {
+                __m256 v = _mm256_maskload_ps(xs + t * C + j, lane_mask(cg - j));
+                lo = _mm256_add_pd(lo, _mm256_cvtps_pd(_mm256_castps256_ps128(v)));
+                hi = _mm256_add_pd(hi, _mm256_cvtps_pd(_mm256_extractf128_ps(v, 1)));
+            }
+        double count = (double)(T * cg);
+        double mean = hsum256d(_mm256_add_pd(lo, hi)) / count;
+        __m256d mud = _mm256_set1_pd(mean);
+        lo = _mm256_setzero_pd(); hi = _mm256_setzero_pd();
+        for (long t = 0; t < T; t++)
+            for (long j = 0; j < cg; j += 8) {
+                __m256i m = lane_mask(cg - j);
+                __m256 v = _mm256_maskload_ps(xs + t * C + j, m);
+                __m256d mlo = _mm256_castsi256_pd(_mm256_cvtepi32_epi64(_mm256_castsi256_si128(m)));
+                __m256d mhi = _mm256_castsi256_pd(_mm256_cvtepi32_epi64(_mm256_extracti128_si256(m, 1)));
+                __m256d a = _mm256_and_pd(mlo, _mm256_sub_pd(_mm256_cvtps_pd(_mm256_castps256_ps128(v)), mud));
+                __m256d d = _mm256_and_pd(mhi, _mm256_sub_pd(_mm256_cvtps_pd(_mm256_extractf128_ps(v, 1)), mud));
+                lo = _mm256_fmadd_pd(a, a, lo);
+                hi = _mm256_fmadd_pd(d, d, hi);
+            }
+        float rstd = (float)(1.0 / sqrt(hsum256d(_mm256_add_pd(lo, hi)) / count + (double)eps));
+        __m256 mu = _mm256_set1_ps((float)mean);
+        const float* fr = film ? film + e * film_se + b * film_sb : 0;
+        for (long j = 0; j < cg; j += 8) {
+            __m256i m = lane_mask(cg - j);
+            long c = g * cg + j;
+            __m256 a = _mm256_mul_ps(load_param(gamma, e * C + c, params_bf16, cg - j, m), _mm256_set1_ps(rstd));
+            __m256 b0 = _mm256_fnmadd_ps(a, mu, load_param(beta, e * C + c, params_bf16, cg - j, m));
+            __m256 s = _mm256_set1_ps(1.0f), fb = _mm256_setzero_ps();
+            if (fr) {
+                if (film_scale) { s = _mm256_maskload_ps(fr + c, m); fb = _mm256_maskload_ps(fr + C + c, m); }
+                else fb = _mm256_maskload_ps(fr + c, m);
+            }
+            for (long t = 0; t < T; t++) {
+                __m256 z = _mm256_fmadd_ps(a, _mm256_maskload_ps(xs + t * C + j, m), b0);
+                _mm256_maskstore_ps(ys + t * C + j, m, _mm256_fmadd_ps(s, mish256(z), fb));
+            }
+        }
+    }
+    return 0;
+}
+#else
+#error "the kernel needs AVX-512F, or AVX2 with FMA"
+#endif
 """
 
 _ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_int, ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_int] + [ctypes.c_long] * 5 + [
     ctypes.c_float, ctypes.c_int]
-_KERNEL = skinny_gemm.LazyKernel(_SOURCE, "mof_group_norm_mish", "avx512 kernel", _ARGTYPES)
+_KERNEL = skinny_gemm.LazyKernel(_SOURCE, "mof_group_norm_mish", "kernel", _ARGTYPES)
 
 
 def kernel_available() -> tuple[bool, str]:
-    """(True, "avx512 kernel") or (False, why not): what `group_norm_mish` runs without autograd."""
+    """(True, e.g. "avx2 kernel") or (False, why not): what `group_norm_mish` runs without autograd."""
     return _KERNEL.available()
 
 

@@ -4,8 +4,10 @@ A frame expert at inference sees one observation window: its layers multiply a w
 W_e ∈ ℝ^{O×K} by only N = B·T' ≤ 32 input vectors, so the cost is reading W (memory bound:
 69 M fp32 weights per expert and step in the paper config). A general GEMM packs W into panels
 first, which reads and writes it again; this kernel streams each W row once: 4 rows of W
-against 4 input vectors at a time in 16 AVX-512 accumulators, every expert and row block one
-OpenMP task (torch's own OpenMP runtime, so no second thread pool competes for the cores).
+against 4 input vectors at a time in 16 AVX-512 accumulators (on a CPU with AVX2 but not
+AVX-512, e.g. an AMD Zen 3, whose 16 vector registers cannot hold that block, as two 2 × 4
+blocks of 8-lane accumulators: `simd_level`), every expert and row block one OpenMP task
+(torch's own OpenMP runtime, so no second thread pool competes for the cores).
 The sum order differs from MKL's, so results agree to float round-off (tests: 1e-4).
 
 bf16 weights (the bf16 inference path) go through a second kernel of the same shape, built from
@@ -14,14 +16,15 @@ X stays fp32, so every product is exact and accumulates in fp32 (which shapes it
 whether the CPU has bf16 arithmetic: `bf16_kernel_limits`). The widening is two unpacks
 against zero per 64-byte load, which leave the elements in an interleaved order; X is permuted
 to that order once per call instead (1-thread paper config, the kernel's products of a chunk
-interleaved with the shift-based widening in one process: 0.97× the time, median of 5 runs). Outside the size range
+interleaved with the shift-based widening in one process: 0.97× the time, median of 5 runs; the
+AVX2 branch widens 8 at a time by the shift and reads X in its own order). Outside the size range
 ``torch.baddbmm`` in bf16 runs instead (X rounded to bf16; `kernel_available_bf16()`).
 
 The C source is compiled on first use with the system C compiler (``cc -O3 -march=native
 -fopenmp``) into ``$MOF_KERNEL_CACHE`` (default ``~/.cache/mof/kernels``), keyed by a hash of
 source, flags, compiler and CPU (`kernel_cache_key`: ``-march=native`` builds for the CPU it
 runs on, so a home shared between machines must not hand one CPU's binary to another, where it
-can die with an illegal instruction). Without a compiler, without AVX-512, with autograd on, off the CPU,
+can die with an illegal instruction). Without a compiler, without AVX-512F or AVX2 + FMA, with autograd on, off the CPU,
 or outside N ≤ `MAX_ROWS`, K ≥ `MIN_REDUCTION`, `batched_linear` uses ``torch.baddbmm`` instead (same math);
 `kernel_available()` says which one runs.
 
@@ -75,12 +78,32 @@ static void im2col_row(const float* xs, long T, long C, long kernel, long stride
 }
 """
 
+#: which branch a built library holds (C, in every kernel source: this module's two and
+#: fused_norm's): its vector width in floats
+LANES_SOURCE = r"""
+#if defined(__AVX512F__)
+int mof_kernel_lanes(void) { return 16; }
+#else
+int mof_kernel_lanes(void) { return 8; }
+#endif
+"""
+
+#: the horizontal sum of an AVX2 vector (C, in both sources' AVX2 branch)
+_AVX2_HSUM_SOURCE = r"""
+static inline float hsum256(__m256 v) {
+    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
+}
+"""
+
 _SOURCE = r"""
 #include <immintrin.h>
 #include <stddef.h>
 #include <stdlib.h>
-""" + _IM2COL_SOURCE + r"""
+""" + LANES_SOURCE + _IM2COL_SOURCE + r"""
 
+#if defined(__AVX512F__)
 /* out[i*4 + j] = <w row i, x row j> for ro <= 4 rows of w and rn <= 4 rows of x (length K). */
 static inline void block4x4(const float* w, const float* x, long K, int ro, int rn, float* out) {
     __m512 acc[4][4];
@@ -101,6 +124,39 @@ static inline void block4x4(const float* w, const float* x, long K, int ro, int 
     }
     for (int i = 0; i < ro; i++) for (int j = 0; j < rn; j++) out[i * 4 + j] = _mm512_reduce_add_ps(acc[i][j]);
 }
+#elif defined(__AVX2__) && defined(__FMA__)
+""" + _AVX2_HSUM_SOURCE + r"""
+/* AVX2 has 16 vector registers, so a 4×4 block of accumulators (16) and its operands would
+   spill: the 4 rows of w go as two 2×4 blocks (8 accumulators, 2 w and 1 x vector live), each
+   w row still read once; x, a few KiB, is read twice from cache. The K mod 8 tail is scalar. */
+static inline void block2x4(const float* w, const float* x, long K, int ro, int rn, float* out) {
+    __m256 acc[2][4];
+    for (int i = 0; i < 2; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm256_setzero_ps();
+    long k = 0;
+    for (; k + 8 <= K; k += 8) {
+        __m256 w0 = _mm256_loadu_ps(w + k), w1 = ro > 1 ? _mm256_loadu_ps(w + K + k) : _mm256_setzero_ps();
+        for (int j = 0; j < 4; j++) {
+            __m256 xv = j < rn ? _mm256_loadu_ps(x + j * K + k) : _mm256_setzero_ps();
+            acc[0][j] = _mm256_fmadd_ps(w0, xv, acc[0][j]);
+            acc[1][j] = _mm256_fmadd_ps(w1, xv, acc[1][j]);
+        }
+    }
+    for (int i = 0; i < ro; i++)
+        for (int j = 0; j < rn; j++) {
+            float t = 0.0f;
+            for (long kk = k; kk < K; kk++) t += w[i * K + kk] * x[j * K + kk];
+            out[i * 4 + j] = hsum256(acc[i][j]) + t;
+        }
+}
+
+/* out[i*4 + j] = <w row i, x row j> for ro <= 4 rows of w and rn <= 4 rows of x (length K). */
+static inline void block4x4(const float* w, const float* x, long K, int ro, int rn, float* out) {
+    block2x4(w, x, K, ro < 2 ? ro : 2, rn, out);
+    if (ro > 2) block2x4(w + 2 * K, x, K, ro - 2, rn, out + 8);
+}
+#else
+#error "the kernel needs AVX-512F, or AVX2 with FMA"
+#endif
 
 /* Y[e, n, o] = bias[e, o] + sum_k X[e, n, k] W[e, o, k];  all contiguous, bias may be NULL. */
 static void products(const float* X, const float* W, const float* bias, float* Y,
@@ -152,16 +208,18 @@ int mof_batched_conv1d(const float* X, const float* W, const float* bias, float*
 #: CI CPU: that instruction ran at 1.6 G/s against 6.4 G/s for the 512-bit FMA (32 vs 16
 #: products each), so the dot-product kernel was compute-bound for N ≥ 4 (measured 1 thread, E=4,
 #: N=4, O=2048, K=10240: 13.5 → 12.2 ms); and X needs no rounding to bf16, so each product is
-#: exact (the weight's bf16 value times the fp32 input). AVX-512F only: no BF16 extension needed.
+#: exact (the weight's bf16 value times the fp32 input). AVX-512F (or AVX2 + FMA) only: no BF16
+#: extension needed.
 _SOURCE_BF16 = r"""
 #include <immintrin.h>
 #include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
-""" + _IM2COL_SOURCE + r"""
+""" + LANES_SOURCE + _IM2COL_SOURCE + r"""
 
 static inline float bf16_to_float(uint16_t v) { uint32_t u = (uint32_t)v << 16; float f; memcpy(&f, &u, 4); return f; }
+#if defined(__AVX512F__)
 /* 16 bf16 → 16 fp32: the bf16 bits are the upper half of the fp32 ones */
 static inline __m512 widen16(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
 
@@ -219,6 +277,45 @@ static void permute_row(const float* s, float* d, long K) {
     }
     for (; k < K; k++) d[k] = s[k];
 }
+#elif defined(__AVX2__) && defined(__FMA__)
+""" + _AVX2_HSUM_SOURCE + r"""
+/* 8 bf16 → 8 fp32 (zero-extend, shift into the upper half) */
+static inline __m256 widen8(const uint16_t* p) {
+    return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i*)p)), 16));
+}
+
+/* as the fp32 kernel's AVX2 block: two 2×4 blocks for the 4 rows of w, each w vector widened
+   once per 4 rows of x, x in its own order (no permutation), the K mod 8 tail scalar */
+static inline void block2x4_bf16(const uint16_t* w, const float* x, long K, int ro, int rn, float* out) {
+    __m256 acc[2][4];
+    for (int i = 0; i < 2; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm256_setzero_ps();
+    long k = 0;
+    for (; k + 8 <= K; k += 8) {
+        __m256 w0 = widen8(w + k), w1 = ro > 1 ? widen8(w + K + k) : _mm256_setzero_ps();
+        for (int j = 0; j < 4; j++) {
+            __m256 xv = j < rn ? _mm256_loadu_ps(x + j * K + k) : _mm256_setzero_ps();
+            acc[0][j] = _mm256_fmadd_ps(w0, xv, acc[0][j]);
+            acc[1][j] = _mm256_fmadd_ps(w1, xv, acc[1][j]);
+        }
+    }
+    for (int i = 0; i < ro; i++)
+        for (int j = 0; j < rn; j++) {
+            float t = 0.0f;
+            for (long kk = k; kk < K; kk++) t += bf16_to_float(w[i * K + kk]) * x[j * K + kk];
+            out[i * 4 + j] = hsum256(acc[i][j]) + t;
+        }
+}
+
+static inline void block4x4_bf16(const uint16_t* w, const float* x, long K, int ro, int rn, float* out) {
+    block2x4_bf16(w, x, K, ro < 2 ? ro : 2, rn, out);
+    if (ro > 2) block2x4_bf16(w + 2 * K, x, K, ro - 2, rn, out + 8);
+}
+
+/* the AVX2 block reads x in its own order: a copy */
+static void permute_row(const float* s, float* d, long K) { memcpy(d, s, sizeof(float) * (size_t)K); }
+#else
+#error "the kernel needs AVX-512F, or AVX2 with FMA"
+#endif
 
 /* Y[e, n, o] = bias[e, o] + sum_k xp[e, n, k] W[e, o, k], xp in the permuted order */
 static void products_bf16(const float* xp, const uint16_t* W, const uint16_t* bias, float* Y,
@@ -280,8 +377,16 @@ int mof_batched_conv1d_bf16(const float* X, const uint16_t* W, const uint16_t* b
 _FLAGS = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC"]
 
 
-def _cpu_has_avx512() -> bool:
-    return "avx512f" in cpu_flags()
+def simd_level(cpuinfo: str | None = None) -> str | None:
+    """Which branch of the kernels' C source ``-march=native`` compiles here: "avx512"
+    (AVX-512F), "avx2" (AVX2 with FMA: e.g. AMD Zen 2-3, Intel before Skylake-X), or None (the
+    kernels cannot run; torch runs instead). ``cpuinfo`` as in `cpu_flags`."""
+    flags = cpu_flags(cpuinfo)
+    if "avx512f" in flags:
+        return "avx512"
+    if {"avx2", "fma"} <= flags:
+        return "avx2"
+    return None
 
 
 def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
@@ -360,11 +465,11 @@ def cpu_identity(cpuinfo: str | None = None) -> str:
     return "; ".join(parts)
 
 
-def kernel_cache_key(source: str, compiler_version: str, cpu: str | None = None) -> str:
-    """The compiled library's cache key: a hash of the source, the flags, the compiler's
-    ``--version`` and the CPU (`cpu_identity`, read here when None)."""
+def kernel_cache_key(source: str, compiler_version: str, cpu: str | None = None, extra_flags: Sequence[str] = ()) -> str:
+    """The compiled library's cache key: a hash of the source, the flags (`_FLAGS` and
+    ``extra_flags``), the compiler's ``--version`` and the CPU (`cpu_identity`, read here when None)."""
     cpu = cpu_identity() if cpu is None else cpu
-    return hashlib.sha256("\0".join([source, " ".join(_FLAGS), compiler_version, cpu]).encode()).hexdigest()[:16]
+    return hashlib.sha256("\0".join([source, " ".join([*_FLAGS, *extra_flags]), compiler_version, cpu]).encode()).hexdigest()[:16]
 
 
 #: the linear kernels' C signature: X, W, bias, Y, then E, N, O, K, then the thread count
@@ -376,25 +481,27 @@ _CONV_ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 8 + [ctypes.c_int]
 
 
 def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: Sequence[type] | None = None,
-           more: Mapping[str, Sequence[type]] | None = None) -> ctypes.CDLL:
-    """Compile `source` (C, AVX-512) into the kernel cache unless it is there, load it and type
-    `symbol` (``argtypes``, default the linear kernels' signature; an int result) and the other
-    symbols of `more` (name → argtypes). Raises RuntimeError without a compiler or AVX-512, or
-    when the compilation fails."""
+           more: Mapping[str, Sequence[type]] | None = None, extra_flags: Sequence[str] = ()) -> ctypes.CDLL:
+    """Compile `source` (C, an AVX-512 and an AVX2 branch: `simd_level`) into the kernel cache
+    unless it is there, load it and type `symbol` (``argtypes``, default the linear kernels'
+    signature; an int result) and the other symbols of `more` (name → argtypes). Raises
+    RuntimeError without a compiler or either instruction set, or when the compilation fails.
+    ``extra_flags`` follow ``-march=native`` (``-mno-avx512f`` compiles the AVX2 branch on an
+    AVX-512 CPU: how the tests check both branches on one machine)."""
     cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if cc is None:
         raise RuntimeError("no C compiler (cc / gcc) on PATH")
-    if not _cpu_has_avx512():
-        raise RuntimeError("the CPU has no AVX-512")
+    if simd_level() is None:
+        raise RuntimeError("the CPU has neither AVX-512F nor AVX2 with FMA")
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    key = kernel_cache_key(source, version)
+    key = kernel_cache_key(source, version, extra_flags=extra_flags)
     target = _writable_cache_dir() / f"{symbol}_{key}.so"
     if not target.exists():
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
             src = Path(tmp) / "kernel.c"
             src.write_text(source)
             out = Path(tmp) / "kernel.so"
-            proc = subprocess.run([cc, *_FLAGS, str(src), "-o", str(out)], capture_output=True, text=True, check=False)
+            proc = subprocess.run([cc, *_FLAGS, *extra_flags, str(src), "-o", str(out)], capture_output=True, text=True, check=False)
             if proc.returncode != 0:
                 raise RuntimeError(f"compiling the kernel failed: {proc.stderr.strip()[:500]}")
             os.replace(out, target)  # atomic: concurrent builders race harmlessly
@@ -435,22 +542,22 @@ class LazyKernel:
         return self._lib
 
     def available(self) -> tuple[bool, str]:
-        """(True, its label) or (False, why not)."""
-        return (True, self.label) if self.library() is not None else (False, self._error or "unknown")
+        """(True, its label after the instruction set, e.g. "avx2 kernel") or (False, why not)."""
+        return (True, f"{simd_level()} {self.label}") if self.library() is not None else (False, self._error or "unknown")
 
 
-_LINEAR = LazyKernel(_SOURCE, "mof_batched_linear", "avx512 kernel", more={"mof_batched_conv1d": _CONV_ARGTYPES})
-_LINEAR_BF16 = LazyKernel(_SOURCE_BF16, "mof_batched_linear_bf16", "avx512 bf16-weight kernel",
+_LINEAR = LazyKernel(_SOURCE, "mof_batched_linear", "kernel", more={"mof_batched_conv1d": _CONV_ARGTYPES})
+_LINEAR_BF16 = LazyKernel(_SOURCE_BF16, "mof_batched_linear_bf16", "bf16-weight kernel",
                           more={"mof_batched_conv1d_bf16": _CONV_ARGTYPES})
 
 
 def kernel_available_bf16() -> tuple[bool, str]:
-    """(True, "avx512 bf16-weight kernel") or (False, why not): what `batched_linear` runs for bf16 weights."""
+    """(True, e.g. "avx512 bf16-weight kernel") or (False, why not): what `batched_linear` runs for bf16 weights."""
     return _LINEAR_BF16.available()
 
 
 def kernel_available() -> tuple[bool, str]:
-    """(True, "avx512 kernel") or (False, why not): what `batched_linear` runs without autograd."""
+    """(True, e.g. "avx2 kernel") or (False, why not): what `batched_linear` runs without autograd."""
     return _LINEAR.available()
 
 

@@ -166,6 +166,9 @@ def test_batched_linear_kernel_equals_torch(shape: tuple[int, int, int, int], mo
 def test_batched_linear_bf16_kernel_equals_torch(shape: tuple[int, int, int, int], monkeypatch: pytest.MonkeyPatch) -> None:
     # bf16 weights: the kernel multiplies them by the fp32 X exactly and accumulates in fp32; the
     # torch fallback rounds X to bf16 first (a bf16 matmul)
+    available, why = skinny_gemm.kernel_available_bf16()
+    if not available:
+        pytest.skip(why)  # no kernel here: the torch path rounds X, which this test would reject
     e, n, o, k = shape
     monkeypatch.setattr(skinny_gemm, "MIN_REDUCTION", 1)
     monkeypatch.setattr(skinny_gemm, "MAX_ROWS_BF16", 64)
@@ -212,13 +215,14 @@ def test_stacked_dit_shares_the_experts_storage() -> None:
 
 
 def test_kernel_is_built_on_this_machine() -> None:
-    # the CI machine has a C compiler and AVX-512: the fast path must actually run there
-    available, why = skinny_gemm.kernel_available()
-    if not skinny_gemm._cpu_has_avx512():
-        pytest.skip("no AVX-512 on this CPU: the torch path is used (" + why + ")")
-    assert available, why
-    available, why = skinny_gemm.kernel_available_bf16()  # AVX-512F is all it needs
-    assert available, why
+    # the CI machines have a C compiler and AVX-512 or AVX2 (an AMD Zen 3 has no AVX-512): the
+    # fast path must actually run there, in the branch of its instruction set
+    level = skinny_gemm.simd_level()
+    if level is None:
+        pytest.skip("neither AVX-512F nor AVX2 with FMA on this CPU: the torch path is used")
+    for available, why in (skinny_gemm.kernel_available(), skinny_gemm.kernel_available_bf16()):
+        assert available, why
+        assert why.startswith(level + " ")
 
 
 def test_experts_must_share_an_architecture() -> None:

@@ -92,7 +92,9 @@ def test_autograd_and_bad_shapes_use_or_refuse_the_torch_path() -> None:
 
 
 def test_the_kernel_is_built_on_this_machine() -> None:
-    if not skinny_gemm._cpu_has_avx512():
-        pytest.skip("no AVX-512 on this CPU: the torch operators run")
+    level = skinny_gemm.simd_level()
+    if level is None:
+        pytest.skip("neither AVX-512F nor AVX2 with FMA on this CPU: the torch operators run")
     available, why = fused_norm.kernel_available()
     assert available, why
+    assert why.startswith(level + " ")

@@ -53,7 +53,7 @@ def test_this_machines_identity_is_read_from_proc_cpuinfo() -> None:
 
 
 @pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
-@pytest.mark.skipif(not skinny_gemm._cpu_has_avx512(), reason="the kernel needs AVX-512")
+@pytest.mark.skipif(skinny_gemm.simd_level() is None, reason="the kernel needs AVX-512F or AVX2 with FMA")
 def test_the_built_library_is_named_by_the_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MOF_KERNEL_CACHE", str(tmp_path))
     skinny_gemm._build()
@@ -66,6 +66,14 @@ def test_the_built_library_is_named_by_the_key(tmp_path: Path, monkeypatch: pyte
     if skinny_gemm.cpu_identity() != skinny_gemm.cpu_identity(SAPPHIRE):
         other = skinny_gemm.kernel_cache_key(skinny_gemm._SOURCE, version, skinny_gemm.cpu_identity(SAPPHIRE))
         assert f"mof_batched_linear_{other}.so" not in built
+
+
+def test_simd_level_is_read_from_the_first_processors_flags() -> None:
+    assert skinny_gemm.simd_level(SAPPHIRE) == "avx512"
+    zen3 = SAPPHIRE.replace(" avx512f avx512_bf16 amx_tile", " fma", 1)
+    assert "avx512f" not in skinny_gemm.cpu_flags(zen3) and skinny_gemm.simd_level(zen3) == "avx2"
+    assert skinny_gemm.simd_level(zen3.replace(" fma", "", 1)) is None  # AVX2 without FMA: no branch compiles
+    assert skinny_gemm.simd_level("") is None
 
 
 def test_native_bf16_is_read_from_the_first_processors_flags() -> None:
