@@ -30,11 +30,38 @@ AVX-512F nor AVX2 with FMA, autograd on, off the CPU, not fp32) `group_norm_mish
 from __future__ import annotations
 
 import ctypes
+import string
 
 import torch
 import torch.nn.functional as F
 
 from mof_core.models import skinny_gemm
+
+#: the exponential's range reduction and polynomial, and Mish before its cut at 20, for one
+#: vector width (C, `string.Template`: ${v} the intrinsics' prefix, ${vec} the vector type,
+#: ${round} the round-to-nearest intrinsic, ${bits} the width in the names). The exponential's
+#: body ends with p = e^r and n; each branch scales p by 2ⁿ its own way. ``mish_value`` is
+#: z · n / (n + 2), n = eᶻ(eᶻ + 2); each branch blends in z past the cut its own way.
+_EXP_BODY = string.Template(r"""
+    /* Cephes expf: x = n ln2 + r (ln2 in two parts), e^r by a degree-5 polynomial, times 2^n */
+    x = ${v}_min_ps(${v}_max_ps(x, ${v}_set1_ps(-87.0f)), ${v}_set1_ps(88.0f));
+    ${vec} n = ${round}(${v}_mul_ps(x, ${v}_set1_ps(1.44269504088896341f)),
+                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    ${vec} r = ${v}_fnmadd_ps(n, ${v}_set1_ps(0.693359375f), x);
+    r = ${v}_fnmadd_ps(n, ${v}_set1_ps(-2.12194440e-4f), r);
+    ${vec} p = ${v}_set1_ps(1.9875691500e-4f);
+    p = ${v}_fmadd_ps(p, r, ${v}_set1_ps(1.3981999507e-3f));
+    p = ${v}_fmadd_ps(p, r, ${v}_set1_ps(8.3334519073e-3f));
+    p = ${v}_fmadd_ps(p, r, ${v}_set1_ps(4.1665795894e-2f));
+    p = ${v}_fmadd_ps(p, r, ${v}_set1_ps(1.6666665459e-1f));
+    p = ${v}_fmadd_ps(p, r, ${v}_set1_ps(5.0000001201e-1f));
+    p = ${v}_fmadd_ps(p, ${v}_mul_ps(r, r), ${v}_add_ps(r, ${v}_set1_ps(1.0f)));""")
+_MISH_VALUE = string.Template(r"""
+static inline ${vec} mish_value${bits}(${vec} z) {
+    ${vec} e = exp${bits}(${v}_min_ps(z, ${v}_set1_ps(20.0f)));
+    ${vec} n = ${v}_mul_ps(e, ${v}_add_ps(e, ${v}_set1_ps(2.0f)));
+    return ${v}_mul_ps(z, ${v}_div_ps(n, ${v}_add_ps(n, ${v}_set1_ps(2.0f))));
+}""")
 
 _SOURCE = r"""
 #include <immintrin.h>
@@ -43,26 +70,13 @@ _SOURCE = r"""
 """ + skinny_gemm.LANES_SOURCE + r"""
 #if defined(__AVX512F__)
 static inline __m512 exp512(__m512 x) {
-    /* Cephes expf: x = n ln2 + r (ln2 in two parts), e^r by a degree-5 polynomial, times 2^n */
-    x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0f)), _mm512_set1_ps(88.0f));
-    __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
-                                    _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-    __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
-    r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
-    __m512 p = _mm512_set1_ps(1.9875691500e-4f);
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.3981999507e-3f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(8.3334519073e-3f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.1665795894e-2f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.6666665459e-1f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201e-1f));
-    p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
+""" + _EXP_BODY.substitute(v="_mm512", vec="__m512", round="_mm512_roundscale_ps") + r"""
     return _mm512_scalef_ps(p, n);
 }
+""" + _MISH_VALUE.substitute(v="_mm512", vec="__m512", bits="512") + r"""
 
 static inline __m512 mish512(__m512 z) {
-    __m512 e = exp512(_mm512_min_ps(z, _mm512_set1_ps(20.0f)));
-    __m512 n = _mm512_mul_ps(e, _mm512_add_ps(e, _mm512_set1_ps(2.0f)));
-    __m512 y = _mm512_mul_ps(z, _mm512_div_ps(n, _mm512_add_ps(n, _mm512_set1_ps(2.0f))));
+    __m512 y = mish_value512(z);
     return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(z, _mm512_set1_ps(20.0f), _CMP_GE_OQ), y, z);
 }
 
@@ -133,26 +147,14 @@ int mof_group_norm_mish(const float* x, float* y, const void* gamma, const void*
    built in the exponent bits (n ∈ [−126, 127] after the clamp, so it equals vscalefps), and the
    masked-off lanes of the variance pass are cleared by an and. */
 static inline __m256 exp256(__m256 x) {
-    x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.0f)), _mm256_set1_ps(88.0f));
-    __m256 n = _mm256_round_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)),
-                               _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-    __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), x);
-    r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.12194440e-4f), r);
-    __m256 p = _mm256_set1_ps(1.9875691500e-4f);
-    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.3981999507e-3f));
-    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(8.3334519073e-3f));
-    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(4.1665795894e-2f));
-    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.6666665459e-1f));
-    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(5.0000001201e-1f));
-    p = _mm256_fmadd_ps(p, _mm256_mul_ps(r, r), _mm256_add_ps(r, _mm256_set1_ps(1.0f)));
+""" + _EXP_BODY.substitute(v="_mm256", vec="__m256", round="_mm256_round_ps") + r"""
     __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
     return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
 }
+""" + _MISH_VALUE.substitute(v="_mm256", vec="__m256", bits="256") + r"""
 
 static inline __m256 mish256(__m256 z) {
-    __m256 e = exp256(_mm256_min_ps(z, _mm256_set1_ps(20.0f)));
-    __m256 n = _mm256_mul_ps(e, _mm256_add_ps(e, _mm256_set1_ps(2.0f)));
-    __m256 y = _mm256_mul_ps(z, _mm256_div_ps(n, _mm256_add_ps(n, _mm256_set1_ps(2.0f))));
+    __m256 y = mish_value256(z);
     return _mm256_blendv_ps(y, z, _mm256_cmp_ps(z, _mm256_set1_ps(20.0f), _CMP_GE_OQ));
 }
 

@@ -38,6 +38,7 @@ import ctypes
 import hashlib
 import os
 import shutil
+import string
 import subprocess
 import tempfile
 import threading
@@ -88,14 +89,51 @@ int mof_kernel_lanes(void) { return 8; }
 #endif
 """
 
-#: the horizontal sum of an AVX2 vector (C, in both sources' AVX2 branch)
-_AVX2_HSUM_SOURCE = r"""
+#: both sources' AVX2 blocks (C, `string.Template`): $suffix names them ("" or "_bf16"), $wtype
+#: is W's element type, $load reads 8 of W as fp32 and $scalar widens one (empty for fp32)
+_AVX2_BLOCKS = string.Template(r"""
 static inline float hsum256(__m256 v) {
     __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
     s = _mm_add_ps(s, _mm_movehl_ps(s, s));
     return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
 }
-"""
+
+/* AVX2 has 16 vector registers, so a 4×4 block of accumulators (16) and its operands would
+   spill: the 4 rows of w go as two 2×4 blocks (8 accumulators, 2 w and 1 x vector live), each
+   w row still read (and, for bf16, widened) once per 4 rows of x; x, a few KiB, is read twice
+   from cache, in its own order. The K mod 8 tail is scalar. */
+static inline void block2x4$suffix(const $wtype* w, const float* x, long K, int ro, int rn, float* out) {
+    __m256 acc[2][4];
+    for (int i = 0; i < 2; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm256_setzero_ps();
+    long k = 0;
+    for (; k + 8 <= K; k += 8) {
+        __m256 w0 = $load(w + k), w1 = ro > 1 ? $load(w + K + k) : _mm256_setzero_ps();
+        for (int j = 0; j < 4; j++) {
+            __m256 xv = j < rn ? _mm256_loadu_ps(x + j * K + k) : _mm256_setzero_ps();
+            acc[0][j] = _mm256_fmadd_ps(w0, xv, acc[0][j]);
+            acc[1][j] = _mm256_fmadd_ps(w1, xv, acc[1][j]);
+        }
+    }
+    for (int i = 0; i < ro; i++)
+        for (int j = 0; j < rn; j++) {
+            float t = 0.0f;
+            for (long kk = k; kk < K; kk++) t += $scalar(w[i * K + kk]) * x[j * K + kk];
+            out[i * 4 + j] = hsum256(acc[i][j]) + t;
+        }
+}
+
+/* out[i*4 + j] = <w row i, x row j> for ro <= 4 rows of w and rn <= 4 rows of x (length K). */
+static inline void block4x4$suffix(const $wtype* w, const float* x, long K, int ro, int rn, float* out) {
+    block2x4$suffix(w, x, K, ro < 2 ? ro : 2, rn, out);
+    if (ro > 2) block2x4$suffix(w + 2 * K, x, K, ro - 2, rn, out + 8);
+}
+""")
+
+
+def _avx2_blocks(suffix: str, wtype: str, load: str, scalar: str) -> str:
+    """`_AVX2_BLOCKS` for one source: the fp32 one, or the bf16-weight one."""
+    return _AVX2_BLOCKS.substitute(suffix=suffix, wtype=wtype, load=load, scalar=scalar)
+
 
 _SOURCE = r"""
 #include <immintrin.h>
@@ -125,35 +163,7 @@ static inline void block4x4(const float* w, const float* x, long K, int ro, int 
     for (int i = 0; i < ro; i++) for (int j = 0; j < rn; j++) out[i * 4 + j] = _mm512_reduce_add_ps(acc[i][j]);
 }
 #elif defined(__AVX2__) && defined(__FMA__)
-""" + _AVX2_HSUM_SOURCE + r"""
-/* AVX2 has 16 vector registers, so a 4×4 block of accumulators (16) and its operands would
-   spill: the 4 rows of w go as two 2×4 blocks (8 accumulators, 2 w and 1 x vector live), each
-   w row still read once; x, a few KiB, is read twice from cache. The K mod 8 tail is scalar. */
-static inline void block2x4(const float* w, const float* x, long K, int ro, int rn, float* out) {
-    __m256 acc[2][4];
-    for (int i = 0; i < 2; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm256_setzero_ps();
-    long k = 0;
-    for (; k + 8 <= K; k += 8) {
-        __m256 w0 = _mm256_loadu_ps(w + k), w1 = ro > 1 ? _mm256_loadu_ps(w + K + k) : _mm256_setzero_ps();
-        for (int j = 0; j < 4; j++) {
-            __m256 xv = j < rn ? _mm256_loadu_ps(x + j * K + k) : _mm256_setzero_ps();
-            acc[0][j] = _mm256_fmadd_ps(w0, xv, acc[0][j]);
-            acc[1][j] = _mm256_fmadd_ps(w1, xv, acc[1][j]);
-        }
-    }
-    for (int i = 0; i < ro; i++)
-        for (int j = 0; j < rn; j++) {
-            float t = 0.0f;
-            for (long kk = k; kk < K; kk++) t += w[i * K + kk] * x[j * K + kk];
-            out[i * 4 + j] = hsum256(acc[i][j]) + t;
-        }
-}
-
-/* out[i*4 + j] = <w row i, x row j> for ro <= 4 rows of w and rn <= 4 rows of x (length K). */
-static inline void block4x4(const float* w, const float* x, long K, int ro, int rn, float* out) {
-    block2x4(w, x, K, ro < 2 ? ro : 2, rn, out);
-    if (ro > 2) block2x4(w + 2 * K, x, K, ro - 2, rn, out + 8);
-}
+""" + _avx2_blocks("", "float", "_mm256_loadu_ps", "") + r"""
 #else
 #error "the kernel needs AVX-512F, or AVX2 with FMA"
 #endif
@@ -278,38 +288,12 @@ static void permute_row(const float* s, float* d, long K) {
     for (; k < K; k++) d[k] = s[k];
 }
 #elif defined(__AVX2__) && defined(__FMA__)
-""" + _AVX2_HSUM_SOURCE + r"""
 /* 8 bf16 → 8 fp32 (zero-extend, shift into the upper half) */
 static inline __m256 widen8(const uint16_t* p) {
     return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i*)p)), 16));
 }
 
-/* as the fp32 kernel's AVX2 block: two 2×4 blocks for the 4 rows of w, each w vector widened
-   once per 4 rows of x, x in its own order (no permutation), the K mod 8 tail scalar */
-static inline void block2x4_bf16(const uint16_t* w, const float* x, long K, int ro, int rn, float* out) {
-    __m256 acc[2][4];
-    for (int i = 0; i < 2; i++) for (int j = 0; j < 4; j++) acc[i][j] = _mm256_setzero_ps();
-    long k = 0;
-    for (; k + 8 <= K; k += 8) {
-        __m256 w0 = widen8(w + k), w1 = ro > 1 ? widen8(w + K + k) : _mm256_setzero_ps();
-        for (int j = 0; j < 4; j++) {
-            __m256 xv = j < rn ? _mm256_loadu_ps(x + j * K + k) : _mm256_setzero_ps();
-            acc[0][j] = _mm256_fmadd_ps(w0, xv, acc[0][j]);
-            acc[1][j] = _mm256_fmadd_ps(w1, xv, acc[1][j]);
-        }
-    }
-    for (int i = 0; i < ro; i++)
-        for (int j = 0; j < rn; j++) {
-            float t = 0.0f;
-            for (long kk = k; kk < K; kk++) t += bf16_to_float(w[i * K + kk]) * x[j * K + kk];
-            out[i * 4 + j] = hsum256(acc[i][j]) + t;
-        }
-}
-
-static inline void block4x4_bf16(const uint16_t* w, const float* x, long K, int ro, int rn, float* out) {
-    block2x4_bf16(w, x, K, ro < 2 ? ro : 2, rn, out);
-    if (ro > 2) block2x4_bf16(w + 2 * K, x, K, ro - 2, rn, out + 8);
-}
+""" + _avx2_blocks("_bf16", "uint16_t", "widen8", "bf16_to_float") + r"""
 
 /* the AVX2 block reads x in its own order: a copy */
 static void permute_row(const float* s, float* d, long K) { memcpy(d, s, sizeof(float) * (size_t)K); }
