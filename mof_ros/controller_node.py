@@ -108,7 +108,8 @@ class ControllerNode(Node):
         self._collector.enter()
         self.get_logger().info(
             f"controller at {self.config.rate_hz:g} Hz, model {self.config.model_path or 'default'}, "
-            f"guard {self.config.guard.force_limit_n:g} N / {self.config.guard.torque_limit_nm:g} N·m"
+            f"guard {self.config.guard.force_limit_n:g} N / {self.config.guard.torque_limit_nm:g} N·m, "
+            f"QP assembled in {self._describe_assembly()}"
         )
         # This thread runs the executor, so the control timer; DDS's threads exist already and
         # keep normal scheduling (the policy is per thread, inherited only by new threads).
@@ -118,6 +119,10 @@ class ControllerNode(Node):
                 self.get_logger().warn(f"realtime_priority: {refused}")
             else:  # "" means read back as SCHED_FIFO at that priority
                 self.get_logger().info(f"control thread under SCHED_FIFO priority {self.config.realtime_priority}")
+
+    def _describe_assembly(self) -> str:
+        ik = self.controller.ik
+        return "C" if ik.assembly == "c" else f"numpy ({ik.assembly_note})"
 
     def _now(self) -> float:
         return ns_to_seconds(self.get_clock().now().nanoseconds)

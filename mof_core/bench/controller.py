@@ -42,6 +42,7 @@ from typing import cast
 
 import numpy as np
 
+from mof_core.control.ik_qp import ASSEMBLIES
 from mof_core.control.realtime import leave_realtime, request_realtime
 
 #: p99 budget of one cycle (s), from the issue.
@@ -73,6 +74,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="after every cycle (untimed in the cycle), constant work of about this many µs, timed on its own: "
         "whether the machine was slow in the same stretches as the cycle (0: off)",
+    )
+    parser.add_argument(
+        "--assembly",
+        choices=ASSEMBLIES,
+        default="auto",
+        help="who builds the IK's QP each cycle: auto (C where it compiles, as controller_node), c, or numpy "
+        "(the reference assembly, for comparison)",
     )
     parser.add_argument(
         "--gc",
@@ -138,6 +146,7 @@ def run_benchmark(
     collector: str = "outside",
     keep_samples: bool = False,
     probe_units: int = 0,
+    assembly: str = "auto",
 ) -> dict[str, object]:
     """Run the benchmark; ``pause_every`` > 0 sleeps 1 ms (untimed) after that many cycles, which
     keeps a SCHED_FIFO loop under the kernel's real-time throttling (95 % of each second).
@@ -156,7 +165,7 @@ def run_benchmark(
     from mof_core.control.controller import TRACKING, WholeBodyController
     from mof_core.control.gc_policy import OutOfLoopCollector
 
-    controller = WholeBodyController()
+    controller = WholeBodyController(assembly=assembly)
     model = controller.model
     cfg = controller.config
     dt = cfg.dt
@@ -272,6 +281,8 @@ def run_benchmark(
         "inputs": _stats(input_s[timed]),
         "submit_chunk": _stats(np.array(submit_s)) | {"count": len(submit_s)},
         "gc": collector,
+        "qp_assembly": controller.ik.assembly,
+        "qp_assembly_note": controller.ik.assembly_note,
         "gc_collections_in_cycles": int(gc_in_cycle[timed].sum()),
         "gc_after_cycle": (_stats(np.array(gc_s)) if gc_s else {}) | {"count": len(gc_s)},
         "budget_p99_us": BUDGET_P99_S * 1e6,
@@ -396,6 +407,7 @@ def run(args: argparse.Namespace) -> int:
             runs.append(run_benchmark(
                 args.cycles, args.warmup, args.replan_period, args.radius, args.period, not args.json,
                 pause_every=20 if realtime else 0, collector=args.gc, keep_samples=True, probe_units=probe_units,
+                assembly=args.assembly,
             ))  # fmt: skip
         samples = [cast(np.ndarray, r.pop("cycle_samples_s")) for r in runs]
         # the cycles are the same in every run: what is slow in all of them is the code's own

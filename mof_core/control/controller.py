@@ -129,13 +129,16 @@ class ControlOutput:
 class WholeBodyController:
     """Chunks and sensor readings in, joint velocities and a status out (see module docstring)."""
 
-    def __init__(self, config: ControllerConfig | None = None, model: pin.Model | None = None) -> None:
+    def __init__(
+        self, config: ControllerConfig | None = None, model: pin.Model | None = None, assembly: str = "auto"
+    ) -> None:
+        """``assembly``: how the IK's QP is built each cycle (`WholeBodyIK`: "auto", "c", "numpy")."""
         self.config = config = config or ControllerConfig()
         if model is None:
             model = robot_model.build_pinocchio_model(config.model_path or None)
         self.model = model
         dt = config.dt
-        self.ik = WholeBodyIK(model, config.ik, dt)
+        self.ik = WholeBodyIK(model, config.ik, dt, assembly)
         self.data = self.ik.data
         self.head = HeadPointer(model, config.head.gain)
         self.queue = TargetQueue(config.scheduler)

@@ -66,11 +66,16 @@ import pinocchio as pin
 from mof_core import robot_model
 from mof_core.control.base_drive import DifferentialDrive
 from mof_core.control.config import IKConfig
+from mof_core.control.native_cycle import NativeQPAssembly
 
 #: The joints the QP commands, after the two base variables (v, ω).
 QP_JOINTS: tuple[str, ...] = robot_model.TORSO_JOINTS + robot_model.RIGHT_ARM_JOINTS + robot_model.LEFT_ARM_JOINTS
 N_BASE = 2
 N_VARS = N_BASE + len(QP_JOINTS)
+#: `WholeBodyIK.solve`'s verdicts on daqp's solution (the C assembly's `finish` returns the same).
+USABLE, NON_FINITE, OUTSIDE_BOUNDS = 0, 1, 2
+#: `WholeBodyIK`'s ``assembly`` choices.
+ASSEMBLIES = ("auto", "c", "numpy")
 #: Largest step (m per cycle) back into the torso–base box the QP asks for when outside it.
 TORSO_RECOVERY_M = 0.002
 #: End-effector frames in arm order (0 = left, 1 = right).
@@ -103,7 +108,12 @@ class IKResult:
 class WholeBodyIK:
     """Differential IK on a Pinocchio model of the RB-Y1 (free joint ``root_joint``)."""
 
-    def __init__(self, model: pin.Model, config: IKConfig, dt: float) -> None:
+    def __init__(self, model: pin.Model, config: IKConfig, dt: float, assembly: str = "auto") -> None:
+        """``assembly``: who builds the QP each cycle: "c" (`native_cycle.NativeQPAssembly`,
+        RuntimeError where it cannot be built), "numpy" (the reference), or "auto" (C where it
+        builds, else numpy; `assembly` and `assembly_note` say which and why)."""
+        if assembly not in ASSEMBLIES:
+            raise ValueError(f"assembly must be one of {ASSEMBLIES}, got {assembly!r}")
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be finite and > 0, got {dt!r}")
         if model.names[1] != robot_model.ROOT_JOINT:
@@ -208,6 +218,38 @@ class WholeBodyIK:
         q0[self.idx_q[:6]] = config.torso_nominal
         self.forward(q0)
         self.torso_reference = self.torso_base_offset().copy()
+        self._native: NativeQPAssembly | None = None
+        #: "c" or "numpy": which assembly `solve` runs; `assembly_note` says why numpy, if so.
+        self.assembly = "numpy"
+        self.assembly_note = "" if assembly == "numpy" else "requested"
+        if assembly != "numpy":
+            try:
+                self._native = self._bind_native()
+                self.assembly, self.assembly_note = "c", ""
+            except RuntimeError as exc:
+                if assembly == "c":
+                    raise
+                self.assembly_note = str(exc)
+        self.forward(q0)
+
+    def _bind_native(self) -> NativeQPAssembly:
+        """The C assembly, bound to this solver's model, data, constants and buffers."""
+        cfg = self.config
+        constants = {
+            "twist": self.B, "H0": self._H0, "w_ee2": self._w_ee2_stacked, "posture_gain_w2": self._posture_gain_w2,
+            "q_nominal": self.q_nominal, "q_min": self.q_min, "q_max": self.q_max, "vdt": self._vdt,
+            "base_lower": self._base_lower, "base_upper": self._base_upper, "acc_dt2": self._acc_dt2,
+            "torso_limit": self.torso_limit, "torso_reference": self.torso_reference,
+        }  # fmt: skip
+        gains = {"ee_gain": cfg.ee_gain, "position_limit_gain": cfg.position_limit_gain, "dt": self.dt,
+                 "torso_recovery": TORSO_RECOVERY_M}  # fmt: skip
+        outputs = {
+            "H": self.H, "f": self.f, "A": self.A, "upper": self.upper, "lower": self.lower, "box_lower": self.box_lower,
+            "box_upper": self.box_upper, "e": self._e, "r": self._r, "M": self._M, "torso_offset": self.torso_offset,
+            "torso_rel": self._torso_rel,
+        }  # fmt: skip
+        frames = (self.ee_frames[0], self.ee_frames[1], self.torso_frame, self.base_frame)
+        return NativeQPAssembly(self.model, self.data, frames, self.idx_q, self.idx_v, constants, gains, outputs)
 
     # ------------------------------------------------------------------------------------------
     def forward(self, q: np.ndarray) -> None:
@@ -247,6 +289,76 @@ class WholeBodyIK:
         its acceleration limit. Assumes `forward(q)` was called for this q.
         Never raises on a numerical failure: the result then has ``ok=False`` and a reason.
         """
+        cfg = self.config
+        native = self._native
+        if native is not None:
+            native.assemble(q, target_positions, target_rotations, feedforward, restart, previous_velocity)
+            pos_err, ori_err = native.position_errors.copy(), native.orientation_errors.copy()
+        else:
+            pos_err, ori_err = self._assemble_numpy(q, target_positions, target_rotations, feedforward, restart,
+                                                    previous_velocity)  # fmt: skip
+        H, f = self.H, self.f
+        t0 = time.perf_counter()
+        try:
+            x, _fval, exitflag, info = daqp.solve(
+                H,
+                f,
+                self.A,
+                self.upper,
+                self.lower,
+                self.sense,
+                iter_limit=cfg.qp_iteration_limit,
+                primal_tol=cfg.qp_primal_tolerance,
+            )
+            if exitflag == -1 and (self.upper[N_VARS : N_VARS + 2].min() < 0 or self.lower[N_VARS : N_VARS + 2].max() > 0):
+                # Coming back into the torso box is infeasible (joints pinned): only forbid
+                # moving further out, which x = 0 satisfies, and solve again.
+                np.maximum(self.upper[N_VARS : N_VARS + 2], 0.0, out=self.upper[N_VARS : N_VARS + 2])
+                np.minimum(self.lower[N_VARS : N_VARS + 2], 0.0, out=self.lower[N_VARS : N_VARS + 2])
+                x, _fval, exitflag, info = daqp.solve(
+                    H, f, self.A, self.upper, self.lower, self.sense,
+                    iter_limit=cfg.qp_iteration_limit, primal_tol=cfg.qp_primal_tolerance,
+                )  # fmt: skip
+            if exitflag == -1 and previous_velocity is not None:
+                # The acceleration window conflicts with the general rows: the box alone.
+                self.lower[:N_VARS] = self.box_lower
+                self.upper[:N_VARS] = self.box_upper
+                x, _fval, exitflag, info = daqp.solve(
+                    H, f, self.A, self.upper, self.lower, self.sense,
+                    iter_limit=cfg.qp_iteration_limit, primal_tol=cfg.qp_primal_tolerance,
+                )  # fmt: skip
+        except Exception as exc:  # daqp raises on malformed input; report, never propagate
+            return IKResult(False, np.zeros(N_VARS), f"QP solver error: {exc}", -99, time.perf_counter() - t0)
+        solve_time = time.perf_counter() - t0
+        iterations = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+        if exitflag < 1:
+            reason = f"QP failed: {_EXIT_FLAGS.get(int(exitflag), f'exit flag {exitflag}')}"
+            return IKResult(False, np.zeros(N_VARS), reason, int(exitflag), solve_time, iterations, pos_err, ori_err)
+        # 10 × daqp's primal tolerance: what daqp's own rounding leaves on an active bound.
+        tol = 10.0 * cfg.qp_primal_tolerance
+        if native is not None:
+            verdict = native.finish(x, tol)
+            velocity = native.velocity.copy()
+        else:
+            verdict, velocity = self._finish_numpy(np.asarray(x, dtype=float), tol)
+        if verdict == NON_FINITE:
+            return IKResult(False, np.zeros(N_VARS), "QP returned a non-finite solution", int(exitflag), solve_time)
+        if verdict == OUTSIDE_BOUNDS:
+            return IKResult(False, np.zeros(N_VARS), "QP solution violates its bounds", int(exitflag), solve_time)
+        return IKResult(True, velocity, "", int(exitflag), solve_time, iterations, pos_err, ori_err)
+
+    def _assemble_numpy(
+        self,
+        q: np.ndarray,
+        target_positions: np.ndarray,
+        target_rotations: np.ndarray,
+        feedforward: bool,
+        restart: bool,
+        previous_velocity: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The QP of this cycle in the buffers (H, f, A, lower, upper, the box), with numpy and
+        Pinocchio's Python API: the reference of `native_cycle.NativeQPAssembly`. Returns the end effectors'
+        position and orientation errors."""
         model, data, cfg, dt = self.model, self.data, self.config, self.dt
         M, e, r = self._M, self._e, self._r
         pos_err = np.zeros(2)
@@ -325,52 +437,19 @@ class WholeBodyIK:
         # the bound asks to come back by up to TORSO_RECOVERY_M per cycle.
         np.maximum(self.torso_limit - p, -TORSO_RECOVERY_M, out=self.upper[N_VARS : N_VARS + 2])
         np.minimum(-self.torso_limit - p, TORSO_RECOVERY_M, out=self.lower[N_VARS : N_VARS + 2])
-        t0 = time.perf_counter()
-        try:
-            x, _fval, exitflag, info = daqp.solve(
-                H,
-                f,
-                self.A,
-                self.upper,
-                self.lower,
-                self.sense,
-                iter_limit=cfg.qp_iteration_limit,
-                primal_tol=cfg.qp_primal_tolerance,
-            )
-            if exitflag == -1 and (self.upper[N_VARS : N_VARS + 2].min() < 0 or self.lower[N_VARS : N_VARS + 2].max() > 0):
-                # Coming back into the torso box is infeasible (joints pinned): only forbid
-                # moving further out, which x = 0 satisfies, and solve again.
-                np.maximum(self.upper[N_VARS : N_VARS + 2], 0.0, out=self.upper[N_VARS : N_VARS + 2])
-                np.minimum(self.lower[N_VARS : N_VARS + 2], 0.0, out=self.lower[N_VARS : N_VARS + 2])
-                x, _fval, exitflag, info = daqp.solve(
-                    H, f, self.A, self.upper, self.lower, self.sense,
-                    iter_limit=cfg.qp_iteration_limit, primal_tol=cfg.qp_primal_tolerance,
-                )  # fmt: skip
-            if exitflag == -1 and previous_velocity is not None:
-                # The acceleration window conflicts with the general rows: the box alone.
-                self.lower[:N_VARS] = self.box_lower
-                self.upper[:N_VARS] = self.box_upper
-                x, _fval, exitflag, info = daqp.solve(
-                    H, f, self.A, self.upper, self.lower, self.sense,
-                    iter_limit=cfg.qp_iteration_limit, primal_tol=cfg.qp_primal_tolerance,
-                )  # fmt: skip
-        except Exception as exc:  # daqp raises on malformed input; report, never propagate
-            return IKResult(False, np.zeros(N_VARS), f"QP solver error: {exc}", -99, time.perf_counter() - t0)
-        solve_time = time.perf_counter() - t0
-        iterations = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
-        if exitflag < 1:
-            reason = f"QP failed: {_EXIT_FLAGS.get(int(exitflag), f'exit flag {exitflag}')}"
-            return IKResult(False, np.zeros(N_VARS), reason, int(exitflag), solve_time, iterations, pos_err, ori_err)
-        x = np.asarray(x, dtype=float)
+        return pos_err, ori_err
+
+    def _finish_numpy(self, x: np.ndarray, tol: float) -> tuple[int, np.ndarray]:
+        """(`USABLE`, u) with x clipped into its bounds and u = x / dt, or (`NON_FINITE` /
+        `OUTSIDE_BOUNDS`, x): daqp's solution checked against the bounds now in the buffers."""
         full = self._full
         full[:N_VARS] = x
         np.matmul(self.A, x, out=full[N_VARS:])
         # max() of a NaN is NaN and NaN > tol is False: test finiteness on the sum first.
-        tol = 10.0 * cfg.qp_primal_tolerance
         if not math.isfinite(float(full.sum())):
-            return IKResult(False, np.zeros(N_VARS), "QP returned a non-finite solution", int(exitflag), solve_time)
+            return NON_FINITE, x
         if float((self.lower - full).max()) > tol or float((full - self.upper).max()) > tol:
-            return IKResult(False, np.zeros(N_VARS), "QP solution violates its bounds", int(exitflag), solve_time)
+            return OUTSIDE_BOUNDS, x
         np.maximum(x, self.lower[:N_VARS], out=x)
         np.minimum(x, self.upper[:N_VARS], out=x)
-        return IKResult(True, x / dt, "", int(exitflag), solve_time, iterations, pos_err, ori_err)
+        return USABLE, x / self.dt

@@ -35,18 +35,15 @@ it, the kernel builds those rows from the unpadded input itself (one C routine i
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
 import string
-import subprocess
-import tempfile
-import threading
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+
+from mof_core import native
+from mof_core.native import cpu_flags as cpu_flags  # re-exported: the kernels' CPU checks
+from mof_core.native import cpu_identity as cpu_identity
 
 #: the kernel runs for at most this many input rows and at least this reduction length: measured
 #: on the 2-core CI CPU (1 thread), it reads W at ~2× MKL's rate for N ≤ 8, K ≥ 1024 (e.g. E=4,
@@ -373,13 +370,6 @@ def simd_level(cpuinfo: str | None = None) -> str | None:
     return None
 
 
-def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
-    """The feature flags of /proc/cpuinfo's first processor (``flags``; ``Features`` on ARM);
-    ``cpuinfo`` is the file's text (read here when None); unreadable → no flag."""
-    fields = _first_processor(cpuinfo)
-    return frozenset(fields.get("flags", fields.get("features", "")).split())
-
-
 def native_bf16(cpuinfo: str | None = None) -> bool:
     """Whether the CPU computes in bf16 itself (AVX512_BF16 or AMX-BF16), so that torch's bf16
     products and convolutions (oneDNN) are native; without it they are emulated, and slower
@@ -402,58 +392,10 @@ def bf16_kernel_limits() -> tuple[int, int]:
     return MAX_ROWS_BF16_EMULATED, MIN_REDUCTION_BF16_EMULATED
 
 
-def _cache_dir() -> Path:
-    return Path(os.environ.get("MOF_KERNEL_CACHE", Path.home() / ".cache" / "mof" / "kernels"))
-
-
-def _writable_cache_dir() -> Path:
-    """The cache dir, or a per-user temp dir when it cannot be created (read-only home)."""
-    for d in (_cache_dir(), Path(tempfile.gettempdir()) / f"mof-kernels-{os.getuid()}"):
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-            if os.access(d, os.W_OK):
-                return d
-        except OSError:
-            continue
-    raise RuntimeError(f"no writable directory for the compiled kernel (tried {_cache_dir()})")
-
-
-def _first_processor(cpuinfo: str | None) -> dict[str, str]:
-    """/proc/cpuinfo's first processor as lower-case key → value (``cpuinfo`` its text, read here
-    when None; unreadable → empty)."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            cpuinfo = ""
-    fields: dict[str, str] = {}
-    for line in cpuinfo.strip().split("\n\n", 1)[0].splitlines():
-        key, sep, value = line.partition(":")
-        if sep:
-            fields.setdefault(key.strip().lower(), value.strip())
-    return fields
-
-
-def cpu_identity(cpuinfo: str | None = None) -> str:
-    """What ``-march=native`` depends on: the machine, and of /proc/cpuinfo's first processor
-    the vendor, family, model, model name and the sorted feature flags (``flags``; ``Features``
-    on ARM). ``cpuinfo`` is the file's text (read here when None); unreadable → the machine only."""
-    import platform
-
-    fields = _first_processor(cpuinfo)
-    parts = [platform.machine()]
-    for key in ("vendor_id", "cpu family", "model", "model name", "cpu implementer", "cpu part"):
-        parts.append(f"{key}={fields.get(key, '')}")
-    flags = fields.get("flags", fields.get("features", ""))
-    parts.append("flags=" + " ".join(sorted(set(flags.split()))))
-    return "; ".join(parts)
-
-
 def kernel_cache_key(source: str, compiler_version: str, cpu: str | None = None, extra_flags: Sequence[str] = ()) -> str:
-    """The compiled library's cache key: a hash of the source, the flags (`_FLAGS` and
-    ``extra_flags``), the compiler's ``--version`` and the CPU (`cpu_identity`, read here when None)."""
-    cpu = cpu_identity() if cpu is None else cpu
-    return hashlib.sha256("\0".join([source, " ".join([*_FLAGS, *extra_flags]), compiler_version, cpu]).encode()).hexdigest()[:16]
+    """The compiled kernel's cache key (`mof_core.native.cache_key`) for `_FLAGS` and
+    ``extra_flags``: a hash of the source, the flags, the compiler's ``--version`` and the CPU."""
+    return native.cache_key(source, [*_FLAGS, *extra_flags], compiler_version, cpu)
 
 
 #: the linear kernels' C signature: X, W, bias, Y, then E, N, O, K, then the thread count
@@ -467,37 +409,18 @@ _CONV_ARGTYPES = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 8 + [ctypes.c_int]
 def _build(source: str = _SOURCE, symbol: str = "mof_batched_linear", argtypes: Sequence[type] | None = None,
            more: Mapping[str, Sequence[type]] | None = None, extra_flags: Sequence[str] = ()) -> ctypes.CDLL:
     """Compile `source` (C, an AVX-512 and an AVX2 branch: `simd_level`) into the kernel cache
-    unless it is there, load it and type `symbol` (``argtypes``, default the linear kernels'
-    signature; an int result) and the other symbols of `more` (name → argtypes). Raises
-    RuntimeError without a compiler or either instruction set, or when the compilation fails.
-    ``extra_flags`` follow ``-march=native`` (``-mno-avx512f`` compiles the AVX2 branch on an
-    AVX-512 CPU: how the tests check both branches on one machine)."""
-    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if cc is None:
-        raise RuntimeError("no C compiler (cc / gcc) on PATH")
+    unless it is there (`mof_core.native.build`), load it and type `symbol` (``argtypes``,
+    default the linear kernels' signature; an int result) and the other symbols of `more`
+    (name → argtypes). Raises RuntimeError without a compiler or either instruction set, or
+    when the compilation fails. ``extra_flags`` follow ``-march=native`` (``-mno-avx512f``
+    compiles the AVX2 branch on an AVX-512 CPU: how the tests check both branches on one machine)."""
     if simd_level() is None:
         raise RuntimeError("the CPU has neither AVX-512F nor AVX2 with FMA")
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    key = kernel_cache_key(source, version, extra_flags=extra_flags)
-    target = _writable_cache_dir() / f"{symbol}_{key}.so"
-    if not target.exists():
-        with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-            src = Path(tmp) / "kernel.c"
-            src.write_text(source)
-            out = Path(tmp) / "kernel.so"
-            proc = subprocess.run([cc, *_FLAGS, *extra_flags, str(src), "-o", str(out)], capture_output=True, text=True, check=False)
-            if proc.returncode != 0:
-                raise RuntimeError(f"compiling the kernel failed: {proc.stderr.strip()[:500]}")
-            os.replace(out, target)  # atomic: concurrent builders race harmlessly
-    lib = ctypes.CDLL(str(target))
-    for name, types in {symbol: _LINEAR_ARGTYPES if argtypes is None else argtypes, **(more or {})}.items():
-        fn = getattr(lib, name)
-        fn.argtypes = list(types)
-        fn.restype = ctypes.c_int
-    return lib
+    symbols = {symbol: _LINEAR_ARGTYPES if argtypes is None else argtypes, **(more or {})}
+    return native.build(source, symbol, [*_FLAGS, *extra_flags], {n: (t, ctypes.c_int) for n, t in symbols.items()})
 
 
-class LazyKernel:
+class LazyKernel(native.LazyLibrary):
     """A C kernel built (`_build`) and loaded on first use, once per process (thread-safe).
     ``MOF_DISABLE_KERNEL`` or a failed build leaves it unavailable, with the reason kept: callers
     then run their torch path. ``argtypes`` default to the linear kernels' signature; `more`
@@ -505,29 +428,12 @@ class LazyKernel:
 
     def __init__(self, source: str, symbol: str, label: str, argtypes: Sequence[type] | None = None,
                  more: Mapping[str, Sequence[type]] | None = None) -> None:
+        super().__init__(lambda: _build(source, symbol, argtypes, more))
         self.source, self.symbol, self.label, self.argtypes, self.more = source, symbol, label, argtypes, more
-        self._lock = threading.Lock()
-        self._lib: ctypes.CDLL | None = None
-        self._error: str | None = None
-
-    def library(self) -> ctypes.CDLL | None:
-        """The loaded library, or None when the kernel cannot run here."""
-        if self._lib is not None or self._error is not None:
-            return self._lib
-        with self._lock:
-            if self._lib is None and self._error is None:
-                if os.environ.get("MOF_DISABLE_KERNEL"):
-                    self._error = "disabled by MOF_DISABLE_KERNEL"
-                else:
-                    try:
-                        self._lib = _build(self.source, self.symbol, self.argtypes, self.more)
-                    except (RuntimeError, OSError) as exc:
-                        self._error = str(exc)
-        return self._lib
 
     def available(self) -> tuple[bool, str]:
         """(True, its label after the instruction set, e.g. "avx2 kernel") or (False, why not)."""
-        return (True, f"{simd_level()} {self.label}") if self.library() is not None else (False, self._error or "unknown")
+        return (True, f"{simd_level()} {self.label}") if self.library() is not None else (False, self.error or "unknown")
 
 
 _LINEAR = LazyKernel(_SOURCE, "mof_batched_linear", "kernel", more={"mof_batched_conv1d": _CONV_ARGTYPES})

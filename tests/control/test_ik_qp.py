@@ -11,6 +11,7 @@ from pink.limits import ConfigurationLimit, VelocityLimit
 from pink.tasks import DampingTask, FrameTask, PostureTask
 
 from mof_core import robot_model as rm
+from mof_core.control import native_cycle
 from mof_core.control.config import IKConfig
 from mof_core.control.ik_qp import N_BASE, QP_JOINTS, WholeBodyIK
 from tests.control.helpers import full_configuration, home_positions, pinocchio_model
@@ -58,11 +59,15 @@ def pink_problem(model: pin.Model, cfg: IKConfig, q: np.ndarray, tp: np.ndarray,
     return pink.build_ik(conf, tasks, DT, damping=cfg.damping, limits=[])
 
 
+@pytest.mark.parametrize("assembly", ["c", "numpy"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("cfg", [IKConfig(), IKConfig(arm_posture_weight=3.0, ee_gain=0.6, posture_gain=0.4)])
-def test_objective_equals_pinks_on_the_drive_subspace(seed: int, cfg: IKConfig) -> None:
+def test_objective_equals_pinks_on_the_drive_subspace(seed: int, cfg: IKConfig, assembly: str) -> None:
+    """Both assemblies (`native_cycle`'s C and the numpy one) against pink's own."""
+    if assembly == "c" and native_cycle.library() is None:
+        pytest.skip(f"no C assembly: {native_cycle.unavailable_reason()}")
     model = pinocchio_model()
-    ik = WholeBodyIK(model, cfg, DT)
+    ik = WholeBodyIK(model, cfg, DT, assembly)
     rng = np.random.default_rng(seed)
     q = random_configuration(model, rng)
     ik.forward(q)

@@ -1,0 +1,220 @@
+"""The C assembly of the IK's QP (`mof_core.control.native_cycle`): its log₆ and Jlog₆ against a
+50-digit reference and Pinocchio, the whole QP and solution against the numpy assembly over
+random configurations and targets, the solution checks, the refusal of a binding that reads the
+wrong memory, and the fall-back to numpy where the C cannot be built."""
+
+from __future__ import annotations
+
+import mpmath
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from mof_core import native
+from mof_core.control import native_cycle
+from mof_core.control.config import IKConfig
+from mof_core.control.controller import WholeBodyController
+from mof_core.control.ik_qp import N_VARS, NON_FINITE, OUTSIDE_BOUNDS, USABLE, WholeBodyIK
+from tests.control.helpers import (
+    KinematicRobot,
+    chunk_from_poses,
+    ee_poses,
+    home_positions,
+    pinocchio_model,
+    translated,
+)
+from tests.control.test_ik_qp import random_configuration, random_targets
+
+pytestmark = pytest.mark.skipif(native_cycle.library() is None, reason=f"no C assembly: {native_cycle.unavailable_reason()}")
+
+DT = 0.01
+#: angles where the closed forms cancel (below 0.3), round π, and in between
+ANGLES = [0.0, 1e-9, 1e-6, 1e-4, 1e-3, 3e-3, 0.01, 0.1, 0.299, 0.301, 1.0, 2.09, 2.1, 3.0, 3.1, np.pi - 1e-5, np.pi - 1e-7]
+
+
+def reference_jlog6(w: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Jlog₆ at (Exp(w), p) from its closed form in 50-digit arithmetic: [[A, C A], [0, A]],
+    A = α I + β w wᵀ + [w]ₓ/2, C = v wᵀ + β w pᵀ + β (w·p) I + [p]ₓ/2, v = γ (w·p) w − (θ² γ + 2β) p."""
+    with mpmath.workdps(50):
+        wm, pm = mpmath.matrix([mpmath.mpf(float(x)) for x in w]), mpmath.matrix([mpmath.mpf(float(x)) for x in p])
+        theta = mpmath.norm(wm)
+        alpha = theta / 2 * mpmath.cot(theta / 2)
+        beta = (1 - alpha) / theta**2
+        gamma = -2 / theta**4 + (1 + mpmath.sin(theta) / theta) / (2 * theta**2 * (1 - mpmath.cos(theta)))
+
+        def skew(a: mpmath.matrix) -> mpmath.matrix:
+            return mpmath.matrix([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+
+        wp = (wm.T * pm)[0]
+        A = alpha * mpmath.eye(3) + beta * wm * wm.T + skew(wm) / 2
+        v = gamma * wp * wm - (theta**2 * gamma + 2 * beta) * pm
+        C = v * wm.T + beta * wm * pm.T + beta * wp * mpmath.eye(3) + skew(pm) / 2
+        out = np.zeros((6, 6))
+        out[:3, :3] = out[3:, 3:] = np.array(A.tolist(), dtype=float)
+        out[:3, 3:] = np.array((C * A).tolist(), dtype=float)
+        return out
+
+
+def reference_log6(w: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """log₆ at (Exp(w), p) in 50-digit arithmetic: (α p − w × p / 2 + β (w·p) w, w)."""
+    with mpmath.workdps(50):
+        wm, pm = mpmath.matrix([mpmath.mpf(float(x)) for x in w]), mpmath.matrix([mpmath.mpf(float(x)) for x in p])
+        theta = mpmath.norm(wm)
+        alpha = theta / 2 * mpmath.cot(theta / 2) if theta > 0 else mpmath.mpf(1)
+        beta = (1 - alpha) / theta**2 if theta > 0 else mpmath.mpf(1) / 12
+        cross = mpmath.matrix([wm[1] * pm[2] - wm[2] * pm[1], wm[2] * pm[0] - wm[0] * pm[2], wm[0] * pm[1] - wm[1] * pm[0]])
+        linear = alpha * pm - cross / 2 + beta * (wm.T * pm)[0] * wm
+        return np.array([float(x) for x in linear] + [float(x) for x in w])
+
+
+@pytest.mark.parametrize("theta", ANGLES)
+def test_log6_and_jlog6_equal_the_50_digit_closed_forms(theta: float) -> None:
+    rng = np.random.default_rng(int(theta * 1e6) % 2**32)
+    for _ in range(5):
+        axis = rng.normal(size=3)
+        w = theta * axis / np.linalg.norm(axis)
+        R, p = pin.exp3(w), rng.normal(size=3)
+        # (the rounding of Exp moves the log by ~1e-16; near π the axis comes from R's symmetric
+        # part: an axial-part formula would be off by ~1e-16 / sin θ there)
+        np.testing.assert_allclose(native_cycle.log6(R, p), reference_log6(w, p), rtol=0, atol=2e-14)
+        if theta > 0.0:
+            np.testing.assert_allclose(native_cycle.jlog6(R, p), reference_jlog6(w, p), rtol=0, atol=5e-14)
+
+
+@pytest.mark.parametrize("theta", ANGLES)
+def test_log6_and_jlog6_agree_with_pinocchio(theta: float) -> None:
+    """Agreement with pin.log6 / pin.Jlog6 to round-off, except Pinocchio's Jlog₆ between its
+    series (θ < 1.2·10⁻⁴) and θ ≈ 0.01, where its closed form loses ~10⁻⁸ (the 50-digit test
+    above shows which of the two is right there)."""
+    rng = np.random.default_rng(7 + int(theta * 1e6) % 2**32)
+    jlog_atol = 1e-6 if 1e-4 < theta < 0.01 else 1e-12
+    for _ in range(5):
+        axis = rng.normal(size=3)
+        T = pin.SE3(pin.exp3(theta * axis / np.linalg.norm(axis)), rng.normal(size=3))
+        np.testing.assert_allclose(native_cycle.log6(T.rotation, T.translation), pin.log6(T).vector, atol=1e-12)
+        np.testing.assert_allclose(native_cycle.jlog6(T.rotation, T.translation), pin.Jlog6(T), atol=jlog_atol)
+
+
+def test_log6_refuses_wrong_shapes() -> None:
+    with pytest.raises(ValueError, match="3x3"):
+        native_cycle.log6(np.eye(4), np.zeros(3))
+
+
+BUFFERS = ("H", "f", "A", "upper", "lower", "box_lower", "box_upper", "_e", "_r", "_M", "torso_offset", "_torso_rel")
+
+
+@pytest.mark.parametrize("cfg", [IKConfig(), IKConfig(arm_posture_weight=3.0, ee_gain=0.6, posture_gain=0.4, base_enabled=False)])
+def test_the_qp_and_its_solution_equal_the_numpy_assembly(cfg: IKConfig) -> None:
+    """300 random configurations (the base anywhere, some joints near their limits), targets up
+    to 0.3 m / 1.2 rad away, with and without feed-forward, restarts and the acceleration window:
+    every buffer the QP is read from, the errors and the solved velocities agree."""
+    model = pinocchio_model()
+    c, reference = WholeBodyIK(model, cfg, DT, "c"), WholeBodyIK(model, cfg, DT, "numpy")
+    assert (c.assembly, reference.assembly) == ("c", "numpy")
+    rng = np.random.default_rng(3)
+    solved = 0
+    for trial in range(300):
+        q = random_configuration(model, rng, margin=0.0 if trial % 4 else 0.002)
+        c.forward(q)
+        reference.forward(q)
+        tp, tr = random_targets(c, rng, scale=0.3 if trial % 3 == 0 else 0.02)
+        previous = rng.normal(scale=0.2, size=N_VARS) if trial % 2 else None
+        feedforward, restart = trial % 3 != 1, trial % 7 == 0
+        a = c.solve(q, tp, tr, feedforward, restart, previous)
+        b = reference.solve(q, tp, tr, feedforward, restart, previous)
+        for name in BUFFERS:
+            x, y = getattr(c, name), getattr(reference, name)
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-11 * max(1.0, float(np.abs(y).max())), err_msg=name)
+        assert (a.ok, a.reason, a.exitflag) == (b.ok, b.reason, b.exitflag)
+        np.testing.assert_allclose(a.position_errors, b.position_errors, atol=1e-14)
+        np.testing.assert_allclose(a.orientation_errors, b.orientation_errors, atol=1e-13)
+        np.testing.assert_allclose(a.velocity, b.velocity, atol=1e-7)
+        solved += a.ok
+    assert solved > 250
+
+
+def test_finish_checks_the_solution_as_the_numpy_path_does() -> None:
+    model = pinocchio_model()
+    ik = WholeBodyIK(model, IKConfig(), DT, "c")
+    assert ik._native is not None
+    rng = np.random.default_rng(4)
+    q = random_configuration(model, rng, margin=0.05)
+    ik.forward(q)
+    result = ik.solve(q, *random_targets(ik, rng, 0.02))
+    assert result.ok, result.reason
+    x = result.velocity * DT
+    tol = 10.0 * ik.config.qp_primal_tolerance
+    cases = {
+        "solution": (x, USABLE),
+        "an arm joint a hair over its bound (clipped)": (np.where(np.arange(N_VARS) == 12, ik.upper[12] + 0.5 * tol, x), USABLE),
+        "an arm joint over its bound": (np.where(np.arange(N_VARS) == 12, ik.upper[12] + 2 * tol, x), OUTSIDE_BOUNDS),
+        "over a wheel row": (np.where(np.arange(N_VARS) == 0, 10.0, x), OUTSIDE_BOUNDS),
+        "NaN": (np.where(np.arange(N_VARS) == 3, np.nan, x), NON_FINITE),
+        "infinite": (np.where(np.arange(N_VARS) == 9, -np.inf, x), NON_FINITE),
+        "finite, but its wheel rows overflow": (np.where(np.arange(N_VARS) == 0, 1e308, x), NON_FINITE),
+    }
+    for name, (candidate, verdict) in cases.items():
+        with np.errstate(invalid="ignore", over="ignore"):  # the reference's product with a NaN, inf, 1e308
+            numpy_verdict, numpy_velocity = ik._finish_numpy(candidate.copy(), tol)
+        assert ik._native.finish(candidate, tol) == numpy_verdict == verdict, name
+        if verdict == USABLE:
+            np.testing.assert_array_equal(ik._native.velocity, numpy_velocity, err_msg=name)
+
+
+def test_a_binding_that_reads_the_wrong_memory_is_refused() -> None:
+    ik = WholeBodyIK(pinocchio_model(), IKConfig(), DT, "c")
+    native_assembly = ik._native
+    assert native_assembly is not None
+    native_assembly._check_binding()  # the real binding passes
+    elsewhere = np.zeros(12)
+    native_assembly._problem.base_pose = native_cycle._pointer(elsewhere)
+    with pytest.raises(RuntimeError, match="not where the C assembly reads them"):
+        native_assembly._check_binding()
+    model = pinocchio_model()
+    fresh = WholeBodyIK(model, IKConfig(), DT, "numpy")
+    bound = WholeBodyIK(model, IKConfig(), DT, "c")
+    assert bound._native is not None
+    constants = dict(bound._native._constants)
+    del constants["H0"]
+    with pytest.raises(ValueError, match=r"constants: missing \['H0'\]"):
+        native_cycle.NativeQPAssembly(model, fresh.data, bound._native.frames, fresh.idx_q, fresh.idx_v, constants,
+                                     {}, {})  # fmt: skip
+
+
+def test_without_the_library_auto_falls_back_to_numpy_and_c_refuses(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(native.DISABLE_VARIABLE, "1")
+    monkeypatch.setattr(native_cycle, "_LIBRARY", native.LazyLibrary(lambda: pytest.fail("built while disabled")))
+    ik = WholeBodyIK(pinocchio_model(), IKConfig(), DT)
+    assert ik.assembly == "numpy" and "MOF_DISABLE_KERNEL" in ik.assembly_note
+    with pytest.raises(RuntimeError, match="MOF_DISABLE_KERNEL"):
+        WholeBodyIK(pinocchio_model(), IKConfig(), DT, "c")
+    with pytest.raises(ValueError, match="assembly must be one of"):
+        WholeBodyIK(pinocchio_model(), IKConfig(), DT, "fortran")
+
+
+def test_the_controller_commands_the_same_with_either_assembly() -> None:
+    """Two controllers, one per assembly, each driving its kinematic robot for 400 cycles after
+    hands that move 5 cm/s ahead and sideways: the commands agree along the whole run."""
+    model = pinocchio_model()
+    left, right = ee_poses(model, home_positions())
+    speed = np.array([0.05, 0.03, -0.02])
+    chunk = chunk_from_poses(0.0, lambda i: (translated(left, speed * 0.2 * i), translated(right, -speed * 0.2 * i)))
+    pairs = [(controller, KinematicRobot(controller)) for controller in
+             (WholeBodyController(model=model, assembly=a) for a in ("c", "numpy"))]  # fmt: skip
+    assert [c.ik.assembly for c, _ in pairs] == ["c", "numpy"]
+    for controller, robot in pairs:
+        robot.feed(0.0)
+        controller.step(0.0)
+        assert controller.submit_chunk(chunk, 0.0) == ""
+    worst, t = 0.0, 0.0
+    for _ in range(400):
+        t += DT
+        outputs = []
+        for controller, robot in pairs:
+            robot.feed(t)
+            out = controller.step(t)
+            assert out.status.mode == "tracking", out.status.reason
+            outputs.append(out.velocity.copy())
+            robot.apply(out, DT)
+        worst = max(worst, float(np.abs(outputs[0] - outputs[1]).max()))
+    assert 0.0 < np.abs(outputs[0]).max() and worst < 1e-8
