@@ -65,6 +65,7 @@ from mof_core.control.head import HeadPointer
 from mof_core.control.ik_qp import N_BASE, QP_JOINTS, IKResult, WholeBodyIK
 from mof_core.control.latency import CommandHistory
 from mof_core.control.lowpass import PoseLowPass, VectorLowPass
+from mof_core.control.native_cycle import NativeTargetChain
 from mof_core.control.odom_history import OdomHistory
 from mof_core.control.rewind import RewindLeftovers
 from mof_core.control.scheduler import VALUES, TargetQueue
@@ -230,6 +231,14 @@ class WholeBodyController:
         self._base_twist_rows = np.asarray(self.ik.drive.twist_matrix)[[0, 1, 5]]
         #: The joints at the cycle's time: measured, carried forward by the history.
         self._joints_now = np.zeros(len(REQUIRED_JOINTS))
+        #: The target chain in C where the QP is (`native_cycle`), else None: `_targets_numpy`.
+        self._native_targets = (
+            NativeTargetChain(self.filters, self.wrench_filters, self.admittance, self.data, self.ik.ee_frames,
+                              self._positions, self._rotations, self._wrench, self.output.target_positions,
+                              self.output.target_rotations)
+            if self.ik.assembly == "c"
+            else None
+        )  # fmt: skip
 
     # ------------------------------------------------------------------------------ inputs
     @property
@@ -628,6 +637,21 @@ class WholeBodyController:
                 if stamp <= now:
                     self.set_odom(stamp, pose)
 
+    def _targets_numpy(self, out: ControlOutput) -> None:
+        """Per arm: the 1 Hz filter of the sampled target, the wrench filter, the admittance and
+        the commanded pose into ``out`` (`native_cycle.NativeTargetChain` is the same in C)."""
+        ik = self.ik
+        for k in range(2):
+            filt = self.filters[k]
+            filt.update(self._positions[k], self._rotations[k])
+            R_ee = ik.ee_pose(k).rotation
+            wrench = self._wrench[k]
+            if self.wrench_filters is not None:
+                self.wrench_filters[k].update(wrench)
+                wrench = self.wrench_filters[k].value
+            self.admittance[k].update(wrench[:3], wrench[3:], R_ee, filt.rotation)
+            self.admittance[k].apply(filt.position, filt.rotation, out.target_positions[k], out.target_rotations[k])
+
     def step(self, now: float) -> ControlOutput:
         """One control cycle at time ``now`` (s, the clock the stamps use)."""
         cfg = self.config
@@ -692,16 +716,11 @@ class WholeBodyController:
         self.queue.drop_past(now)
         self.queue.sample(now, self._values, self._rotations)
         out = self.output
-        for k in range(2):
-            filt = self.filters[k]
-            filt.update(self._positions[k], self._rotations[k])
-            R_ee = ik.ee_pose(k).rotation
-            wrench = self._wrench[k]
-            if self.wrench_filters is not None:
-                self.wrench_filters[k].update(wrench)
-                wrench = self.wrench_filters[k].value
-            self.admittance[k].update(wrench[:3], wrench[3:], R_ee, filt.rotation)
-            self.admittance[k].apply(filt.position, filt.rotation, out.target_positions[k], out.target_rotations[k])
+        chain = self._native_targets
+        if chain is not None and chain.ready():
+            chain.run()  # the loop below, in C (the filters were reset above if they had no state)
+        else:
+            self._targets_numpy(out)
         # 6. IK, with the commanded targets' motion over the last cycle fed forward.
         if restart:
             self._previous_u[:] = 0.0  # the hold before commanded zero

@@ -1,13 +1,16 @@
-"""The per-cycle assembly of `WholeBodyIK`'s QP in C, beside its numpy assembly (the reference).
+"""The control cycle's arithmetic in C: the IK's QP assembly and the target chain, beside their
+Python implementations (the references, and what runs where no C compiler is).
 
-Why: on a 2-vCPU AMD Zen 3 the numpy assembly of `ik_qp.WholeBodyIK.solve` took ~170 µs of a
-~320 µs control cycle, in ~100 numpy and Pinocchio calls of 1–8 µs each (daqp's own solve is
-~17 µs of it), and the cycle's p99 (the issue's 500 µs budget) was 2× its median. The same
-arithmetic in one C call reads Pinocchio's results in place and writes the QP into the buffers
-the numpy assembly fills (``H``, ``f``, ``A``, ``lower``, ``upper``, the box, the errors), so
-daqp, the retries and every reader of those buffers are unchanged.
+Why: on a 2-vCPU AMD Zen 3 (stop 26, docs/controller.md) the numpy assembly of
+`ik_qp.WholeBodyIK.solve` took ~170 µs of a ~320 µs back-to-back cycle, in ~100 numpy and
+Pinocchio calls of 1–8 µs each (daqp's own solve is ~17 µs of it), and the filters, the
+admittance and the commanded pose another ~60 µs the same way. Paced at 100 Hz, as
+controller_node runs, each of those calls finds the caches cold: the cycle took ~900 µs. Each
+stage is now one C call that reads Pinocchio's results in place and writes into the very buffers
+the Python code fills, so daqp, the retries, the filters' and admittances' ``reset`` and every
+reader of that state are unchanged.
 
-What the C reads, bound once (`NativeQPAssembly.__init__`):
+`NativeQPAssembly` (for `WholeBodyIK`) reads, bound once:
 
 * ``data.J`` after ``pin.computeJointJacobians`` (6 × nv, column-major, each joint's column a
   spatial motion in the world frame: linear at the world origin, then angular) and the
@@ -19,35 +22,44 @@ What the C reads, bound once (`NativeQPAssembly.__init__`):
   the frame's parent joint (others are zero), ``LOCAL``: (Rᵀ(v − p × ω), Rᵀω) with (R, p) the
   frame's placement; ``LOCAL_WORLD_ALIGNED``: (v − p × ω, ω).
 
-What it computes (`ik_qp` module doc has the objective and constraints), per end effector k:
+and computes (`ik_qp` module doc has the objective and constraints), per end effector k:
 T_bt = T_ee⁻¹ T_target, e_k = log₆(T_bt), J_k = Jlog₆(T_bt⁻¹) · ᵇJ_ee S, r_k = α e_k (+ the
 target's feed-forward Jlog₆(T_bt⁻¹) Ad(T_bt) log₆(T_prev⁻¹ T_target)), then
 H = H₀ + Σ_k J_kᵀ W² J_k, f = −Σ_k J_kᵀ W² r_k − posture term, the joint box, the acceleration
 window, the torso–base rows; and after daqp (`finish`) the same checks of its solution as the
 numpy path (finite, within the bounds to 10 × the primal tolerance), clipped into the bounds.
 
-log₃, log₆ and Jlog₆ follow Pinocchio's formulas (so results agree to round-off; tests compare
-them with ``pin.log6`` / ``pin.Jlog6`` and the whole QP with the numpy assembly), with two
-choices of our own: θ = atan2(‖a‖, (tr R − 1)/2) with a the axial part of R (accurate at every
-angle), the axis from the symmetric part of R when θ > 2π/3 (where a is small), and the
-Taylor series of β(θ) = 1/θ² − cot(θ/2)/(2θ) and of β′(θ)/θ below θ = 0.3, where the closed
-forms cancel (β′/θ loses 2/θ⁴ against 2/θ⁴; Pinocchio switches only at θ ≈ 1.2·10⁻⁴).
+`NativeTargetChain` (for `WholeBodyController`) is, per arm, `lowpass.PoseLowPass.update`
+(p += β (p_in − p), R ← R Exp(β Log(Rᵀ R_in))), the optional wrench filter, `Admittance.update`
+(x ← x_ss + (x − x_ss) e^{−K dt / D}, norms clipped) and `Admittance.apply` (p = p_ref + R_ref x,
+R = R_ref Exp(θ)), in place on those objects' state arrays.
 
-The library is plain C (``-O3``, no ``-march=native``, no fast-math: IEEE arithmetic, every sum in
-its written order), built and
-cached like the policy's kernels (`mof_core.native`); without a compiler, or with
-``MOF_DISABLE_KERNEL`` set, `WholeBodyIK` assembles with numpy (``assembly`` says which).
+log₃, log₆, Jlog₆ and Exp follow Pinocchio's formulas (so results agree to round-off; tests
+compare them with ``pin.log6`` / ``pin.Jlog6`` / ``pin.exp3``, with 50-digit references, and both
+stages with their Python code), with choices of our own: θ = atan2(‖a‖, (tr R − 1)/2) with a the
+axial part of R (accurate at every angle), the axis from the symmetric part of R when θ > 2π/3
+(where a is small), and the Taylor series of β(θ) = 1/θ² − cot(θ/2)/(2θ) and of β′(θ)/θ below
+θ = 0.3, where the closed forms cancel (β′/θ loses 2/θ⁴ against 2/θ⁴; Pinocchio switches only
+at θ ≈ 1.2·10⁻⁴, and its Jlog₆ is off by up to 4·10⁻⁸ at θ ≈ 10⁻³, ours by 10⁻¹⁶).
+
+The library is plain C (``-O3``, no ``-march=native``, no fast-math: IEEE arithmetic, every sum
+in its written order), built and cached like the policy's kernels (`mof_core.native`); without
+a compiler, or with ``MOF_DISABLE_KERNEL`` set, `WholeBodyIK` assembles with numpy and the
+controller runs its Python chain (``WholeBodyIK.assembly`` says which, and why).
 """
 
 from __future__ import annotations
 
 import ctypes
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pinocchio as pin
 
 from mof_core import native
+from mof_core.control.admittance import Admittance
+from mof_core.control.lowpass import PoseLowPass, VectorLowPass
 
 SOURCE = r"""
 #include <math.h>
@@ -371,6 +383,93 @@ int mof_ik_finish(mof_ik_problem *P, double tol) {
     for (long i = 0; i < n; ++i) P->u[i] = fmin(fmax(P->x[i], P->lower[i]), P->upper[i]) / P->dt;
     return 0;
 }
+
+/* exp3: R = cos t I + (sin t / t) [w]x + ((1 - cos t) / t^2) w w^T, t = |w| */
+static void exp3(const double *w, double *R) {
+    double t2 = dot3(w, w), t = sqrt(t2), a, b, c;
+    if (t < 1e-4) {
+        a = 1.0 - t2 / 6.0;
+        b = 0.5 - t2 / 24.0;
+        c = 1.0 - 0.5 * t2;
+    } else {
+        double sh = sin(0.5 * t);
+        a = sin(t) / t;
+        b = 2.0 * sh * sh / t2;
+        c = cos(t);
+    }
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) R[3 * i + j] = b * w[i] * w[j] + (i == j ? c : 0.0);
+    R[1] -= a * w[2]; R[2] += a * w[1]; R[3] += a * w[2];
+    R[5] -= a * w[0]; R[6] -= a * w[1]; R[7] += a * w[0];
+}
+
+int mof_exp3(const double *w, double *R) { exp3(w, R); return 0; }
+int mof_log3(const double *R, double *w) { log3(R, w); return 0; }
+
+typedef struct {
+    const double *ee_pose[2];              /* data.oMf[ee]: the measured tool frames */
+    const double *input_p, *input_R;       /* 2x3, 2x3x3 row-major: the scheduler's sample */
+    const double *wrench;                  /* 2x6: force, torque in the tool frame */
+    double *filter_p[2], *filter_R[2];     /* PoseLowPass.position (3), .rotation (3x3 row-major) */
+    double *wrench_filter[2];              /* VectorLowPass.value (6), NULL without the filter */
+    double *offset[2];                     /* Admittance.offset (6) */
+    const double *decay[2], *gain[2], *desired[2];   /* Admittance's per-axis constants (6) */
+    double beta, wrench_beta, max_translation, max_rotation;
+    long admittance;                       /* AdmittanceConfig.enabled */
+    double *out_p, *out_R;                 /* ControlOutput.target_positions (2x3), target_rotations */
+} mof_targets;
+
+static void clip_norm(double *x, double limit) {
+    double n2 = dot3(x, x);
+    if (n2 > limit * limit) {
+        double k = limit / sqrt(n2);
+        for (int i = 0; i < 3; ++i) x[i] *= k;
+    }
+}
+
+/* per arm: the 1 Hz filter (p += beta (p_in - p), R = R Exp(beta Log(R^T R_in))), the wrench filter,
+   the admittance (offset = ss + (offset - ss) decay, ss = gain (wrench in the reference frame - desired),
+   norms clipped), and the commanded pose p = p_ref + R_ref x, R = R_ref Exp(theta) */
+int mof_targets_run(mof_targets *T) {
+    for (int k = 0; k < 2; ++k) {
+        double *p = T->filter_p[k], *R = T->filter_R[k];
+        const double *p_in = T->input_p + 3 * k, *R_in = T->input_R + 9 * k;
+        double rel[9], v[3], step[9], Rn[9];
+        for (int i = 0; i < 3; ++i) p[i] += T->beta * (p_in[i] - p[i]);
+        mat3_tmul(R, R_in, rel);
+        log3(rel, v);
+        for (int i = 0; i < 3; ++i) v[i] *= T->beta;
+        exp3(v, step);
+        mat3_mul(R, step, Rn);
+        memcpy(R, Rn, sizeof Rn);
+        const double *wrench = T->wrench + 6 * k;
+        if (T->wrench_filter[k]) {
+            double *wf = T->wrench_filter[k];
+            for (int i = 0; i < 6; ++i) wf[i] += T->wrench_beta * (wrench[i] - wf[i]);
+            wrench = wf;
+        }
+        double *offset = T->offset[k];
+        if (T->admittance) {
+            double Ree[9], pee[3], ss[6];
+            read_pose(T->ee_pose[k], Ree, pee);
+            mat3_tmul(R, Ree, rel);            /* tool frame -> reference frame */
+            mat3_vec(rel, wrench, ss);
+            mat3_vec(rel, wrench + 3, ss + 3);
+            for (int i = 0; i < 6; ++i) {
+                ss[i] = (ss[i] - T->desired[k][i]) * T->gain[k][i];
+                offset[i] = (offset[i] - ss[i]) * T->decay[k][i] + ss[i];
+            }
+            clip_norm(offset, T->max_translation);
+            clip_norm(offset + 3, T->max_rotation);
+        }
+        double dx[3], turn[9];
+        mat3_vec(R, offset, dx);
+        for (int i = 0; i < 3; ++i) T->out_p[3 * k + i] = dx[i] + p[i];
+        exp3(offset + 3, turn);
+        mat3_mul(R, turn, T->out_R + 9 * k);
+    }
+    return 0;
+}
 """
 
 _P = ctypes.POINTER(ctypes.c_double)
@@ -402,13 +501,16 @@ _PROBLEM_P = ctypes.POINTER(_Problem)
 _LIBRARY = native.LazyLibrary(
     lambda: native.build(
         SOURCE,
-        "mof_ik_qp",
+        "mof_control_cycle",
         _FLAGS,
         {
             "mof_ik_assemble": ([_PROBLEM_P, ctypes.c_int, ctypes.c_int, ctypes.c_int], ctypes.c_int),
             "mof_ik_finish": ([_PROBLEM_P, ctypes.c_double], ctypes.c_int),
             "mof_log6": ([ctypes.c_void_p] * 3, ctypes.c_int),
             "mof_jlog6": ([ctypes.c_void_p] * 3, ctypes.c_int),
+            "mof_exp3": ([ctypes.c_void_p] * 2, ctypes.c_int),
+            "mof_log3": ([ctypes.c_void_p] * 2, ctypes.c_int),
+            "mof_targets_run": ([ctypes.c_void_p], ctypes.c_int),
         },
     )
 )
@@ -605,3 +707,111 @@ class NativeQPAssembly:
         2 outside a bound by more than ``tol``."""
         self.x[:] = x
         return int(self._finish(self._ref, tol))
+
+
+class _Targets(ctypes.Structure):
+    _fields_ = [
+        ("ee_pose", _P * 2), ("input_p", _P), ("input_R", _P), ("wrench", _P),
+        ("filter_p", _P * 2), ("filter_R", _P * 2), ("wrench_filter", _P * 2), ("offset", _P * 2),
+        ("decay", _P * 2), ("gain", _P * 2), ("desired", _P * 2),
+        ("beta", ctypes.c_double), ("wrench_beta", ctypes.c_double), ("max_translation", ctypes.c_double),
+        ("max_rotation", ctypes.c_double), ("admittance", ctypes.c_long),
+        ("out_p", _P), ("out_R", _P),
+    ]  # fmt: skip
+
+
+class NativeTargetChain:
+    """The cycle's target chain in C, per arm: `lowpass.PoseLowPass.update`, the optional wrench
+    filter (`lowpass.VectorLowPass.update`), `admittance.Admittance.update` and
+    `Admittance.apply` (those Python methods are the reference; module doc). It updates the
+    filters' and admittances' own state arrays in place, so their ``reset`` and every reader of
+    their state stay as they are; it assumes the filters are initialized (`ready`).
+
+    Bound to: the two filters, wrench filters (or None), admittances; the Pinocchio data and
+    end-effector frames (the measured tool rotations, after the IK's forward pass); the sampled
+    targets (2, 3) / (2, 3, 3) and the wrenches (2, 6) it reads; the commanded targets (2, 3) /
+    (2, 3, 3) it writes. None of these arrays may be replaced afterwards."""
+
+    def __init__(
+        self,
+        filters: Sequence[PoseLowPass],
+        wrench_filters: Sequence[VectorLowPass] | None,
+        admittances: Sequence[Admittance],
+        data: pin.Data,
+        ee_frames: tuple[int, int],
+        sampled_positions: np.ndarray,
+        sampled_rotations: np.ndarray,
+        wrenches: np.ndarray,
+        target_positions: np.ndarray,
+        target_rotations: np.ndarray,
+    ) -> None:
+        lib = library()
+        if lib is None:
+            raise RuntimeError(f"the C target chain is not available: {unavailable_reason()}")
+        self._run = lib.mof_targets_run
+        self.filters, self.wrench_filters = list(filters), None if wrench_filters is None else list(wrench_filters)
+        self._keep: list[object] = [data, self.filters, self.wrench_filters]
+        shapes = {"sampled_positions": (sampled_positions, (2, 3)), "sampled_rotations": (sampled_rotations, (2, 3, 3)),
+                  "wrenches": (wrenches, (2, 6)), "target_positions": (target_positions, (2, 3)),
+                  "target_rotations": (target_rotations, (2, 3, 3))}  # fmt: skip
+        for name, (array, shape) in shapes.items():
+            _check_buffer(name, array, shape)
+        T = _Targets()
+        poses = [data.oMf[f] for f in ee_frames]
+        self._keep.append(poses)
+        for k in range(2):
+            T.ee_pose[k] = _pointer(poses[k].rotation)
+            filt, adm = filters[k], admittances[k]
+            _check_buffer("filter position", filt.position, (3,))
+            _check_buffer("filter rotation", filt.rotation, (3, 3))
+            _check_buffer("admittance offset", adm.offset, (6,))
+            T.filter_p[k], T.filter_R[k], T.offset[k] = _pointer(filt.position), _pointer(filt.rotation), _pointer(adm.offset)
+            if wrench_filters is not None:
+                _check_buffer("wrench filter", wrench_filters[k].value, (6,))
+                T.wrench_filter[k] = _pointer(wrench_filters[k].value)
+            for name, value in (("decay", adm._decay), ("gain", adm._gain), ("desired", adm._desired)):
+                held = np.array(value, dtype=np.float64)
+                _check_buffer(f"admittance {name}", held, (6,))
+                self._keep.append(held)
+                getattr(T, name)[k] = _pointer(held)
+        betas = {f.beta for f in filters}
+        config = admittances[0].config
+        if len(betas) != 1 or any(a.config != config for a in admittances):
+            raise ValueError("both arms' filters and admittances must share one configuration")
+        T.beta = betas.pop()
+        T.wrench_beta = wrench_filters[0].beta if wrench_filters is not None else 0.0
+        T.max_translation, T.max_rotation = config.max_offset_translation_m, config.max_offset_rotation_rad
+        T.admittance = int(config.enabled)
+        T.input_p, T.input_R, T.wrench = _pointer(sampled_positions), _pointer(sampled_rotations), _pointer(wrenches)
+        T.out_p, T.out_R = _pointer(target_positions), _pointer(target_rotations)
+        self._keep += [sampled_positions, sampled_rotations, wrenches, target_positions, target_rotations]
+        self._targets = T
+        self._address = ctypes.addressof(T)
+
+    def ready(self) -> bool:
+        """Whether every filter it updates has a state (`run` assumes so)."""
+        return all(f.initialized for f in self.filters) and (
+            self.wrench_filters is None or all(f.initialized for f in self.wrench_filters)
+        )
+
+    def run(self) -> None:
+        """One cycle of the chain for both arms (after the IK's forward pass and the sample)."""
+        self._run(self._address)
+
+
+def _check_buffer(name: str, array: np.ndarray, shape: tuple[int, ...]) -> None:
+    if array.shape != shape or array.dtype != np.float64 or not array.flags["C_CONTIGUOUS"]:
+        raise ValueError(f"{name}: expected a contiguous float64 array of shape {shape}, got {array.dtype} {array.shape}")
+
+
+def exp3(rotation_vector: np.ndarray) -> np.ndarray:
+    """The C Exp of a rotation vector (3×3), for the tests (`pin.exp3` is the reference)."""
+    w = np.ascontiguousarray(rotation_vector, dtype=np.float64)
+    if w.shape != (3,):
+        raise ValueError(f"expected a rotation vector (3,), got {w.shape}")
+    lib = library()
+    if lib is None:
+        raise RuntimeError(f"the C cycle is not available: {unavailable_reason()}")
+    R = np.zeros((3, 3))
+    lib.mof_exp3(w.ctypes.data, R.ctypes.data)
+    return R

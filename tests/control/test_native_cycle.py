@@ -5,6 +5,8 @@ wrong memory, and the fall-back to numpy where the C cannot be built."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import mpmath
 import numpy as np
 import pinocchio as pin
@@ -12,9 +14,11 @@ import pytest
 
 from mof_core import native
 from mof_core.control import native_cycle
-from mof_core.control.config import IKConfig
+from mof_core.control.admittance import Admittance
+from mof_core.control.config import AdmittanceConfig, ControllerConfig, IKConfig
 from mof_core.control.controller import WholeBodyController
 from mof_core.control.ik_qp import N_VARS, NON_FINITE, OUTSIDE_BOUNDS, USABLE, WholeBodyIK
+from mof_core.control.lowpass import PoseLowPass, VectorLowPass
 from tests.control.helpers import (
     KinematicRobot,
     chunk_from_poses,
@@ -192,29 +196,150 @@ def test_without_the_library_auto_falls_back_to_numpy_and_c_refuses(monkeypatch:
         WholeBodyIK(pinocchio_model(), IKConfig(), DT, "fortran")
 
 
-def test_the_controller_commands_the_same_with_either_assembly() -> None:
-    """Two controllers, one per assembly, each driving its kinematic robot for 400 cycles after
-    hands that move 5 cm/s ahead and sideways: the commands agree along the whole run."""
+@pytest.mark.parametrize("wrench_filter_hz", [0.0, 5.0])
+def test_the_controller_commands_the_same_with_either_assembly(wrench_filter_hz: float) -> None:
+    """Two controllers, one with the C cycle (QP and target chain), one with numpy, each driving
+    its kinematic robot for 400 cycles after hands that move 5 cm/s ahead and sideways while
+    the wrists feel a varying wrench (the admittance yields): the commands agree all along."""
     model = pinocchio_model()
+    config = ControllerConfig(admittance=AdmittanceConfig(wrench_filter_hz=wrench_filter_hz))
     left, right = ee_poses(model, home_positions())
     speed = np.array([0.05, 0.03, -0.02])
     chunk = chunk_from_poses(0.0, lambda i: (translated(left, speed * 0.2 * i), translated(right, -speed * 0.2 * i)))
     pairs = [(controller, KinematicRobot(controller)) for controller in
-             (WholeBodyController(model=model, assembly=a) for a in ("c", "numpy"))]  # fmt: skip
+             (WholeBodyController(config, model, assembly=a) for a in ("c", "numpy"))]  # fmt: skip
     assert [c.ik.assembly for c, _ in pairs] == ["c", "numpy"]
+    assert pairs[0][0]._native_targets is not None and pairs[1][0]._native_targets is None
     for controller, robot in pairs:
         robot.feed(0.0)
         controller.step(0.0)
         assert controller.submit_chunk(chunk, 0.0) == ""
     worst, t = 0.0, 0.0
-    for _ in range(400):
+    outputs: list[np.ndarray] = []
+    for n in range(400):
         t += DT
         outputs = []
         for controller, robot in pairs:
+            robot.force[:] = [[8.0 * np.sin(0.05 * n), 3.0, -5.0], [-4.0, 6.0 * np.cos(0.03 * n), 2.0]]
+            robot.torque[:] = [[0.3, -0.2 * np.sin(0.04 * n), 0.1], [0.0, 0.2, -0.3]]
             robot.feed(t)
             out = controller.step(t)
             assert out.status.mode == "tracking", out.status.reason
-            outputs.append(out.velocity.copy())
+            outputs.append(np.concatenate([out.velocity, out.target_positions.ravel(), out.target_rotations.ravel()]))
             robot.apply(out, DT)
         worst = max(worst, float(np.abs(outputs[0] - outputs[1]).max()))
+    offset = pairs[0][0].admittance[0].offset
+    assert np.linalg.norm(offset[:3]) > 0.01  # the admittance moved the targets
     assert 0.0 < np.abs(outputs[0]).max() and worst < 1e-8
+
+
+@pytest.mark.parametrize("theta", [0.0, 1e-12, 1e-6, 9.9e-5, 1.01e-4, 0.01, 1.0, 3.0, np.pi])
+def test_exp3_equals_pinocchios(theta: float) -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        axis = rng.normal(size=3)
+        w = theta * axis / np.linalg.norm(axis)
+        np.testing.assert_allclose(native_cycle.exp3(w), pin.exp3(w), rtol=0, atol=4e-16)
+
+
+@dataclass
+class ChainParts:
+    """One set of the target chain's parts and buffers."""
+
+    config: AdmittanceConfig
+    filters: list[PoseLowPass] = field(init=False)
+    wrench_filters: list[VectorLowPass] | None = field(init=False)
+    admittances: list[Admittance] = field(init=False)
+    sampled_positions: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
+    sampled_rotations: np.ndarray = field(default_factory=lambda: np.zeros((2, 3, 3)))
+    wrenches: np.ndarray = field(default_factory=lambda: np.zeros((2, 6)))
+    target_positions: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
+    target_rotations: np.ndarray = field(default_factory=lambda: np.zeros((2, 3, 3)))
+
+    def __post_init__(self) -> None:
+        self.filters = [PoseLowPass(1.0, DT) for _ in range(2)]
+        hz = self.config.wrench_filter_hz
+        self.wrench_filters = None if hz == 0 else [VectorLowPass(hz, DT, 6) for _ in range(2)]
+        self.admittances = [Admittance(self.config, DT) for _ in range(2)]
+
+    def chain_arguments(self, data: pin.Data, frames: tuple[int, int]) -> list[object]:
+        return [self.filters, self.wrench_filters, self.admittances, data, frames, self.sampled_positions,
+                self.sampled_rotations, self.wrenches, self.target_positions, self.target_rotations]  # fmt: skip
+
+
+CHAIN_CONFIGS = {
+    "paper": AdmittanceConfig(),
+    "filtered-wrench-force-gain": AdmittanceConfig(wrench_filter_hz=5.0, force_gain=(0.01, 0.0, 0.02),
+                                                   desired_wrench=(1.0, 0.0, -2.0, 0.0, 0.1, 0.0)),
+    "disabled": AdmittanceConfig(enabled=False),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", CHAIN_CONFIGS)
+def test_the_target_chain_equals_the_python_filters_and_admittance(name: str) -> None:
+    """300 cycles of random targets and wrenches (up to ~500 N and 50 N·m, so the offsets hit
+    their clipping norms) through the C chain and through PoseLowPass / VectorLowPass /
+    Admittance themselves: every state and both commanded poses agree."""
+    config = CHAIN_CONFIGS[name]
+    model = pinocchio_model()
+    data = model.createData()
+    frames = (model.getFrameId("left_ee"), model.getFrameId("right_ee"))
+    c, reference = ChainParts(config), ChainParts(config)
+    chain = native_cycle.NativeTargetChain(*c.chain_arguments(data, frames))  # type: ignore[arg-type]
+    rng = np.random.default_rng(12)
+    clipped = 0
+    for n in range(300):
+        if n % 50 == 0:  # the arm moves: a new measured tool frame
+            pin.framesForwardKinematics(model, data, random_configuration(model, rng, margin=0.05))
+        positions = rng.normal(size=(2, 3))
+        rotations = np.array([pin.exp3(rng.normal(size=3)) for _ in range(2)])
+        wrenches = rng.normal(scale=[60.0] * 3 + [6.0] * 3, size=(2, 6)) * (3.0 if n % 7 == 0 else 1.0)
+        for parts in (c, reference):
+            parts.sampled_positions[:] = positions
+            parts.sampled_rotations[:] = rotations
+            parts.wrenches[:] = wrenches
+            if n == 0:
+                for k in range(2):
+                    parts.filters[k].reset(positions[k] + 0.1, rotations[k].T)
+                    if parts.wrench_filters is not None:
+                        parts.wrench_filters[k].reset(np.zeros(6))
+        assert chain.ready()
+        chain.run()
+        for k in range(2):
+            filt, adm = reference.filters[k], reference.admittances[k]
+            filt.update(positions[k], rotations[k])
+            wrench = wrenches[k]
+            if reference.wrench_filters is not None:
+                reference.wrench_filters[k].update(wrench)
+                wrench = reference.wrench_filters[k].value
+            adm.update(wrench[:3], wrench[3:], data.oMf[frames[k]].rotation, filt.rotation)
+            adm.apply(filt.position, filt.rotation, reference.target_positions[k], reference.target_rotations[k])
+            for what, x, y in (("filter p", c.filters[k].position, filt.position),
+                               ("filter R", c.filters[k].rotation, filt.rotation),
+                               ("offset", c.admittances[k].offset, adm.offset)):  # fmt: skip
+                # (random targets put the filter's relative rotation anywhere, near π too, where
+                # Log amplifies the rounding of R by 1 / sin θ: 1e-12 between two exact methods)
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-10, err_msg=f"{what}, arm {k}, cycle {n}")
+            clipped += bool(np.isclose(np.linalg.norm(adm.offset[:3]), config.max_offset_translation_m))
+        np.testing.assert_allclose(c.target_positions, reference.target_positions, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(c.target_rotations, reference.target_rotations, rtol=0, atol=1e-10)
+    assert (clipped > 20) == config.enabled  # the clipping ran (and the disabled one never moved)
+
+
+def test_the_target_chain_refuses_buffers_it_cannot_read() -> None:
+    model = pinocchio_model()
+    data = model.createData()
+    frames = (model.getFrameId("left_ee"), model.getFrameId("right_ee"))
+    args = ChainParts(AdmittanceConfig()).chain_arguments(data, frames)
+    for index, value, message in (
+        (7, np.zeros((2, 6), dtype=np.float32), "wrenches"),
+        (6, np.zeros((2, 3, 3))[:, :, ::-1], "sampled_rotations"),
+        (2, [Admittance(AdmittanceConfig(), DT), Admittance(AdmittanceConfig(stiffness_translational=(1.0, 1.0, 1.0)), DT)],
+         "one configuration"),
+    ):  # fmt: skip
+        bad = list(args)
+        bad[index] = value
+        with pytest.raises(ValueError, match=message):
+            native_cycle.NativeTargetChain(*bad)  # type: ignore[arg-type]
+    unready = native_cycle.NativeTargetChain(*args)  # type: ignore[arg-type]
+    assert not unready.ready()  # no filter has a state yet: the controller runs the Python chain
