@@ -76,6 +76,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "whether the machine was slow in the same stretches as the cycle (0: off)",
     )
     parser.add_argument(
+        "--paced",
+        action="store_true",
+        help="run the cycles at the controller's rate (100 Hz: sleep to the next tick after each, as "
+        "controller_node's timer does; the cycles then find their caches cold) instead of back to back; "
+        "takes cycles / rate seconds per run",
+    )
+    parser.add_argument(
         "--assembly",
         choices=ASSEMBLIES,
         default="auto",
@@ -147,6 +154,7 @@ def run_benchmark(
     keep_samples: bool = False,
     probe_units: int = 0,
     assembly: str = "auto",
+    paced: bool = False,
 ) -> dict[str, object]:
     """Run the benchmark; ``pause_every`` > 0 sleeps 1 ms (untimed) after that many cycles, which
     keeps a SCHED_FIFO loop under the kernel's real-time throttling (95 % of each second).
@@ -155,7 +163,10 @@ def run_benchmark(
     cycles' wall-clock seconds under ``"cycle_samples_s"`` (an array, not JSON). ``probe_units`` > 0:
     that many `ConstantWork` units after every cycle (outside the cycle's timing), their statistics
     under ``"probe"`` and their agreement with the cycle's slow stretches under
-    ``"slow_window_correlation"``."""
+    ``"slow_window_correlation"``. ``paced``: each cycle starts on the controller's own period
+    (sleeping to the next tick after the untimed work, a late cycle restarting the schedule), as
+    controller_node's timer runs it, instead of right after the previous one. ``assembly``: the
+    `WholeBodyController`'s (C or numpy cycle arithmetic)."""
     import pinocchio as pin
     from tqdm import tqdm
 
@@ -227,6 +238,7 @@ def run_benchmark(
     gc.callbacks.append(on_gc)
     bar = tqdm(range(total), desc="controller cycles", disable=not progress, mininterval=1.0)
     n = 0
+    next_tick = time.perf_counter()
     for n in bar:
         t += dt
         t0 = time.perf_counter()
@@ -266,6 +278,13 @@ def run_benchmark(
             gc_s.append(time.perf_counter() - t4)
         if pause_every and n % pause_every == pause_every - 1:
             time.sleep(0.001)
+        if paced:
+            next_tick += dt
+            delay = next_tick - time.perf_counter()
+            if delay > 0.0:
+                time.sleep(delay)
+            else:  # late: the next cycle starts now (a timer does not run missed ticks in a burst)
+                next_tick = time.perf_counter()
     gc.callbacks.remove(on_gc)
     out_of_loop.exit()
     timed = slice(warmup, total)
@@ -281,6 +300,8 @@ def run_benchmark(
         "inputs": _stats(input_s[timed]),
         "submit_chunk": _stats(np.array(submit_s)) | {"count": len(submit_s)},
         "gc": collector,
+        "paced": paced,
+        "period_s": dt if paced else 0.0,
         "qp_assembly": controller.ik.assembly,
         "qp_assembly_note": controller.ik.assembly_note,
         "gc_collections_in_cycles": int(gc_in_cycle[timed].sum()),
@@ -406,8 +427,8 @@ def run(args: argparse.Namespace) -> int:
         for _ in range(args.repeats):
             runs.append(run_benchmark(
                 args.cycles, args.warmup, args.replan_period, args.radius, args.period, not args.json,
-                pause_every=20 if realtime else 0, collector=args.gc, keep_samples=True, probe_units=probe_units,
-                assembly=args.assembly,
+                pause_every=20 if realtime and not args.paced else 0, collector=args.gc, keep_samples=True,
+                probe_units=probe_units, assembly=args.assembly, paced=args.paced,
             ))  # fmt: skip
         samples = [cast(np.ndarray, r.pop("cycle_samples_s")) for r in runs]
         # the cycles are the same in every run: what is slow in all of them is the code's own

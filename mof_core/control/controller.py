@@ -714,12 +714,13 @@ class WholeBodyController:
                     self.wrench_filters[k].reset(self._wrench[k])
             self.look_filter.initialized = False
         self.queue.drop_past(now)
-        self.queue.sample(now, self._values, self._rotations)
         out = self.output
         chain = self._native_targets
         if chain is not None and chain.ready():
-            chain.run()  # the loop below, in C (the filters were reset above if they had no state)
+            # the sample and `_targets_numpy`, in C (the filters were reset above if they had no state)
+            chain.run_sampled(self.queue, now, self._values)
         else:
+            self.queue.sample(now, self._values, self._rotations)
             self._targets_numpy(out)
         # 6. IK, with the commanded targets' motion over the last cycle fed forward.
         if restart:

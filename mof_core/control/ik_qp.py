@@ -219,9 +219,10 @@ class WholeBodyIK:
         self.forward(q0)
         self.torso_reference = self.torso_base_offset().copy()
         self._native: NativeQPAssembly | None = None
-        #: "c" or "numpy": which assembly `solve` runs; `assembly_note` says why numpy, if so.
+        #: "c" or "numpy": which assembly `solve` runs; `assembly_note` says why numpy, if so
+        #: ("requested", or why the C could not be built).
         self.assembly = "numpy"
-        self.assembly_note = "" if assembly == "numpy" else "requested"
+        self.assembly_note = "requested"
         if assembly != "numpy":
             try:
                 self._native = self._bind_native()

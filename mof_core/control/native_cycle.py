@@ -60,6 +60,7 @@ import pinocchio as pin
 from mof_core import native
 from mof_core.control.admittance import Admittance
 from mof_core.control.lowpass import PoseLowPass, VectorLowPass
+from mof_core.control.scheduler import VALUES, TargetQueue
 
 SOURCE = r"""
 #include <math.h>
@@ -430,7 +431,29 @@ static void clip_norm(double *x, double limit) {
 /* per arm: the 1 Hz filter (p += beta (p_in - p), R = R Exp(beta Log(R^T R_in))), the wrench filter,
    the admittance (offset = ss + (offset - ss) decay, ss = gain (wrench in the reference frame - desired),
    norms clipped), and the commanded pose p = p_ref + R_ref x, R = R_ref Exp(theta) */
-int mof_targets_run(mof_targets *T) {
+/* the scheduler's sample (TargetQueue.sample) at row i of its queue, fraction s: the linear channels
+   (11: both positions, grippers, look-at) v_i + s d_i into values, the rotations R_ik Exp(s w_ik) (the
+   queue's only action's rotations when omegas is NULL) into T->input_R */
+static void sample(mof_targets *T, const double *values, const double *deltas, const double *rotations,
+                   const double *omegas, long i, double s, double *out_values) {
+    for (int c = 0; c < 11; ++c) out_values[c] = deltas[11 * i + c] * s + values[11 * i + c];
+    double *R_out = (double *)T->input_R;
+    if (!omegas) {
+        memcpy(R_out, rotations, 18 * sizeof(double));
+        return;
+    }
+    for (int k = 0; k < 2; ++k) {
+        double w[3], step[9];
+        for (int j = 0; j < 3; ++j) w[j] = s * omegas[6 * i + 3 * k + j];
+        exp3(w, step);
+        mat3_mul(rotations + 18 * i + 9 * k, step, R_out + 9 * k);
+    }
+}
+
+/* values NULL: the sample is in input_p / input_R already */
+int mof_targets_run(mof_targets *T, const double *values, const double *deltas, const double *rotations,
+                    const double *omegas, long segment, double fraction, double *out_values) {
+    if (values) sample(T, values, deltas, rotations, omegas, segment, fraction, out_values);
     for (int k = 0; k < 2; ++k) {
         double *p = T->filter_p[k], *R = T->filter_R[k];
         const double *p_in = T->input_p + 3 * k, *R_in = T->input_R + 9 * k;
@@ -510,7 +533,7 @@ _LIBRARY = native.LazyLibrary(
             "mof_jlog6": ([ctypes.c_void_p] * 3, ctypes.c_int),
             "mof_exp3": ([ctypes.c_void_p] * 2, ctypes.c_int),
             "mof_log3": ([ctypes.c_void_p] * 2, ctypes.c_int),
-            "mof_targets_run": ([ctypes.c_void_p], ctypes.c_int),
+            "mof_targets_run": ([ctypes.c_void_p] * 5 + [ctypes.c_long, ctypes.c_double, ctypes.c_void_p], ctypes.c_int),
         },
     )
 )
@@ -787,6 +810,8 @@ class NativeTargetChain:
         self._keep += [sampled_positions, sampled_rotations, wrenches, target_positions, target_rotations]
         self._targets = T
         self._address = ctypes.addressof(T)
+        self._values: np.ndarray | None = None
+        self._values_address = 0
 
     def ready(self) -> bool:
         """Whether every filter it updates has a state (`run` assumes so)."""
@@ -796,7 +821,20 @@ class NativeTargetChain:
 
     def run(self) -> None:
         """One cycle of the chain for both arms (after the IK's forward pass and the sample)."""
-        self._run(self._address)
+        self._run(self._address, None, None, None, None, 0, 0.0, None)
+
+    def run_sampled(self, queue: TargetQueue, now: float, values: np.ndarray) -> None:
+        """`scheduler.TargetQueue.sample` at ``now`` into ``values`` (its (VALUES,) row, whose first
+        six entries must be the sampled positions this chain reads) and the sampled rotations,
+        then `run`, in one call. LookupError from an empty queue, as `sample`."""
+        segment, fraction = queue.segment(now)
+        addresses = queue.addresses()
+        if self._values is not values:
+            _check_buffer("values", values, (VALUES,))
+            if values.ctypes.data != ctypes.cast(self._targets.input_p, ctypes.c_void_p).value:
+                raise ValueError("values must begin with the sampled positions the chain reads")
+            self._values, self._values_address = values, values.ctypes.data
+        self._run(self._address, *addresses, segment, fraction, self._values_address)
 
 
 def _check_buffer(name: str, array: np.ndarray, shape: tuple[int, ...]) -> None:

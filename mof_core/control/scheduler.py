@@ -46,6 +46,9 @@ class TargetQueue:
         self._cursor = 0
         self._values = np.zeros((0, VALUES))
         self._deltas = np.zeros((0, VALUES))
+        #: `addresses`, and the arrays they were taken from
+        self._addresses: tuple[int, int, int, int | None] | None = None
+        self._addresses_of: tuple[np.ndarray, ...] = ()
 
     def __len__(self) -> int:
         return self.times.shape[0]
@@ -152,6 +155,23 @@ class TargetQueue:
             return
         for k in range(2):
             slerp(self.rotations[i, k], self.omegas[i, k], s, out=rotations[k])
+
+    def addresses(self) -> tuple[int, int, int, int | None]:
+        """Where `sample` reads, for its C form (`native_cycle.NativeTargetChain.run_sampled`):
+        the linear rows and their differences (N, VALUES), the rotations (N, 2, 3, 3) and the
+        segments' rotation vectors (N − 1, 2, 3; None for a single action), all C-contiguous
+        float64 (they are: concatenations and row slices of them). Recomputed whenever one of the
+        arrays is another object than when they were taken (a submit or a drop replaces them)."""
+        arrays = (self._values, self._deltas, self.rotations, self.omegas)
+        cached = self._addresses_of
+        if self._addresses is None or any(a is not b for a, b in zip(arrays, cached, strict=True)):
+            for a in arrays:
+                if a.dtype != np.float64 or not a.flags["C_CONTIGUOUS"]:
+                    raise ValueError("the queue's arrays must be C-contiguous float64 for the C sample")
+            omegas = self.omegas.ctypes.data if self.omegas.shape[0] else None
+            self._addresses = (self._values.ctypes.data, self._deltas.ctypes.data, self.rotations.ctypes.data, omegas)
+            self._addresses_of = arrays
+        return self._addresses
 
     def sample_parts(self, now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`sample` split into (positions (2,3), rotations (2,3,3), grippers (2,), look-at (3,))."""

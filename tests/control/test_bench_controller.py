@@ -1,6 +1,7 @@
 """`mof bench controller` options take effect (no timing is asserted): ``--threads`` sets the
 thread count OpenBLAS itself reports, the collector stays out of the timed cycles, and
-``--realtime`` either runs under SCHED_FIFO or says why not. And `OutOfLoopCollector` holds
+``--realtime`` either runs under SCHED_FIFO or says why not, ``--paced`` keeps the controller's
+period and ``--assembly`` picks the cycle's arithmetic. And `OutOfLoopCollector` holds
 automatic collections back until `after_cycle`, which frees the cycles."""
 
 from __future__ import annotations
@@ -10,12 +11,14 @@ import json
 import os
 import subprocess
 import sys
+import time
 import weakref
 
 import numpy as np
 import pytest
 
 from mof_core.bench.controller import ConstantWork, slow_window_correlation
+from mof_core.control import native_cycle
 from mof_core.control.gc_policy import OutOfLoopCollector
 
 
@@ -35,6 +38,18 @@ def test_threads_sets_openblas_at_run_time(threads: int) -> None:
     assert result["blas_threads"] == threads
     assert result["gc"] == "outside" and result["gc_collections_in_cycles"] == 0
     assert result["modes"] == {"tracking": 40}
+
+
+def test_paced_runs_each_cycle_on_the_controllers_period_and_assembly_picks_the_arithmetic() -> None:
+    start = time.monotonic()
+    paced = _bench("--paced", "--repeats", "1", "--no-reference", "--assembly", "numpy")
+    # 40 cycles on a 10 ms schedule cannot take less than 0.4 s (a sleep never returns early)
+    assert time.monotonic() - start >= 40 * 0.01
+    assert paced["paced"] is True and paced["period_s"] == 0.01 and paced["modes"] == {"tracking": 40}
+    assert paced["qp_assembly"] == "numpy" and paced["qp_assembly_note"] == "requested"
+    plain = _bench("--repeats", "1", "--no-reference")
+    assert plain["paced"] is False and plain["period_s"] == 0.0
+    assert plain["qp_assembly"] == ("c" if native_cycle.library() is not None else "numpy")
 
 
 def test_repeats_report_each_run_the_per_cycle_minimum_and_a_constant_work_reference() -> None:

@@ -15,10 +15,12 @@ import pytest
 from mof_core import native
 from mof_core.control import native_cycle
 from mof_core.control.admittance import Admittance
-from mof_core.control.config import AdmittanceConfig, ControllerConfig, IKConfig
+from mof_core.control.chunk import DecodedChunk
+from mof_core.control.config import AdmittanceConfig, ControllerConfig, IKConfig, SchedulerConfig
 from mof_core.control.controller import WholeBodyController
 from mof_core.control.ik_qp import N_VARS, NON_FINITE, OUTSIDE_BOUNDS, USABLE, WholeBodyIK
 from mof_core.control.lowpass import PoseLowPass, VectorLowPass
+from mof_core.control.scheduler import VALUES, TargetQueue
 from tests.control.helpers import (
     KinematicRobot,
     chunk_from_poses,
@@ -343,3 +345,46 @@ def test_the_target_chain_refuses_buffers_it_cannot_read() -> None:
             native_cycle.NativeTargetChain(*bad)  # type: ignore[arg-type]
     unready = native_cycle.NativeTargetChain(*args)  # type: ignore[arg-type]
     assert not unready.ready()  # no filter has a state yet: the controller runs the Python chain
+
+
+def _random_decoded(stamp: float, horizon: int, rng: np.random.Generator) -> DecodedChunk:
+    rotations = np.array([[pin.exp3(rng.normal(size=3)) for _ in range(2)] for _ in range(horizon)])
+    return DecodedChunk(stamp, stamp + 0.2 * np.arange(horizon), rng.normal(size=(horizon, 2, 3)), rotations,
+                        rng.uniform(size=(horizon, 2)), rng.normal(size=(horizon, 3)) if horizon > 1 else None)  # fmt: skip
+
+
+def test_the_chains_sample_equals_the_schedulers() -> None:
+    """`run_sampled` against `TargetQueue.sample` on queues of random chunks: across replacing
+    submits, drops of past actions, the ends held, a one-action chunk, a cleared queue."""
+    model = pinocchio_model()
+    data = model.createData()
+    frames = (model.getFrameId("left_ee"), model.getFrameId("right_ee"))
+    values = np.zeros(VALUES)
+    parts = ChainParts(AdmittanceConfig())
+    parts.sampled_positions = values[:6].reshape(2, 3)
+    chain = native_cycle.NativeTargetChain(*parts.chain_arguments(data, frames))  # type: ignore[arg-type]
+    for k in range(2):
+        parts.filters[k].reset(np.zeros(3), np.eye(3))
+    queue = TargetQueue(SchedulerConfig())
+    rng = np.random.default_rng(13)
+    reference_values, reference_rotations = np.zeros(VALUES), np.zeros((2, 3, 3))
+    checked = 0
+    single = 0
+    for stamp, horizon in ((0.0, 16), (1.6, 16), (3.3, 1), (3.6, 16)):
+        if horizon == 1:
+            queue.clear()
+        queue.submit(_random_decoded(stamp, horizon, rng), stamp)
+        for now in stamp + np.arange(0.0, 1.7 if horizon > 1 else 0.3, 0.01):
+            if stamp == 3.6:
+                queue.drop_past(now)
+            single += len(queue) == 1
+            queue.sample(now, reference_values, reference_rotations)
+            chain.run_sampled(queue, now, values)
+            np.testing.assert_allclose(values, reference_values, rtol=0, atol=1e-15, equal_nan=True)
+            np.testing.assert_allclose(parts.sampled_rotations, reference_rotations, rtol=0, atol=2e-15)
+            checked += 1
+    assert checked > 400 and single > 20
+    with pytest.raises(ValueError, match="begin with the sampled positions"):
+        chain.run_sampled(queue, 4.0, np.zeros(VALUES))
+    with pytest.raises(LookupError):
+        chain.run_sampled(TargetQueue(SchedulerConfig()), 0.0, values)
