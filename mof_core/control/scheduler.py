@@ -48,7 +48,7 @@ class TargetQueue:
         self._deltas = np.zeros((0, VALUES))
         #: `addresses`, and the arrays they were taken from
         self._addresses: tuple[int, int, int, int | None] | None = None
-        self._addresses_of: tuple[np.ndarray, ...] = ()
+        self._addresses_of: tuple[np.ndarray, ...] = (self._values, self._deltas, self.rotations, self.omegas)
 
     def __len__(self) -> int:
         return self.times.shape[0]
@@ -107,6 +107,7 @@ class TargetQueue:
         )
         self._deltas = np.zeros_like(self._values)
         self._deltas[:-1] = np.diff(self._values, axis=0)
+        self.addresses()  # taken here, with the chunk (the cycle's sample only reads them)
 
     def drop_past(self, now: float) -> None:
         """Drop actions before the newest one at or before ``now``."""
@@ -116,6 +117,9 @@ class TargetQueue:
         i = int(np.searchsorted(self.times, now, side="right")) - 1
         if i <= 0 or n == 0:
             return
+        # `addresses` taken from these very arrays move i rows on: the same memory (re-reading
+        # them through numpy cost ~19 µs of the cycle that drops an action, every 0.2 s)
+        shift = self._addresses if self._is_addressed() else None
         self.times = self.times[i:]
         self.positions = self.positions[i:]
         self.rotations = self.rotations[i:]
@@ -125,6 +129,12 @@ class TargetQueue:
         self._values = self._values[i:]
         self._deltas = self._deltas[i:]
         self._cursor = 0
+        if shift is not None and (omegas := shift[3]) is not None:
+            values, deltas, rotations = shift[:3]
+            self._addresses = (values + i * self._values.strides[0], deltas + i * self._deltas.strides[0],
+                               rotations + i * self.rotations.strides[0],
+                               omegas + i * self.omegas.strides[0] if self.omegas.shape[0] else None)  # fmt: skip
+            self._addresses_of = (self._values, self._deltas, self.rotations, self.omegas)
 
     def segment(self, now: float) -> tuple[int, float]:
         """(i, s): ``now`` lies at fraction s ∈ [0, 1] of segment [tᵢ, tᵢ₊₁] (clamped at the ends)."""
@@ -156,21 +166,28 @@ class TargetQueue:
         for k in range(2):
             slerp(self.rotations[i, k], self.omegas[i, k], s, out=rotations[k])
 
+    def _is_addressed(self) -> bool:
+        """Whether `addresses` were taken from the arrays the queue holds now."""
+        of = self._addresses_of
+        return (self._addresses is not None and of[0] is self._values and of[1] is self._deltas
+                and of[2] is self.rotations and of[3] is self.omegas)  # fmt: skip
+
     def addresses(self) -> tuple[int, int, int, int | None]:
         """Where `sample` reads, for its C form (`native_cycle.NativeTargetChain.run_sampled`):
         the linear rows and their differences (N, VALUES), the rotations (N, 2, 3, 3) and the
         segments' rotation vectors (N − 1, 2, 3; None for a single action), all C-contiguous
-        float64 (they are: concatenations and row slices of them). Recomputed whenever one of the
-        arrays is another object than when they were taken (a submit or a drop replaces them)."""
-        arrays = (self._values, self._deltas, self.rotations, self.omegas)
-        cached = self._addresses_of
-        if self._addresses is None or any(a is not b for a, b in zip(arrays, cached, strict=True)):
+        float64 (they are: concatenations and row slices of them). Taken again whenever one of
+        the arrays is another object than when they were taken (a submit replaces them; a drop
+        moves them on by the rows it drops)."""
+        if not self._is_addressed():
+            arrays = (self._values, self._deltas, self.rotations, self.omegas)
             for a in arrays:
                 if a.dtype != np.float64 or not a.flags["C_CONTIGUOUS"]:
                     raise ValueError("the queue's arrays must be C-contiguous float64 for the C sample")
             omegas = self.omegas.ctypes.data if self.omegas.shape[0] else None
             self._addresses = (self._values.ctypes.data, self._deltas.ctypes.data, self.rotations.ctypes.data, omegas)
             self._addresses_of = arrays
+        assert self._addresses is not None
         return self._addresses
 
     def sample_parts(self, now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -380,6 +380,9 @@ def test_the_chains_sample_equals_the_schedulers() -> None:
             single += len(queue) == 1
             queue.sample(now, reference_values, reference_rotations)
             chain.run_sampled(queue, now, values)
+            omegas = queue.omegas.ctypes.data if len(queue) > 1 else None  # (a drop moved them on)
+            assert queue.addresses() == (queue._values.ctypes.data, queue._deltas.ctypes.data,
+                                         queue.rotations.ctypes.data, omegas)  # fmt: skip
             np.testing.assert_allclose(values, reference_values, rtol=0, atol=1e-15, equal_nan=True)
             np.testing.assert_allclose(parts.sampled_rotations, reference_rotations, rtol=0, atol=2e-15)
             checked += 1
