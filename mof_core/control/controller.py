@@ -713,7 +713,8 @@ class WholeBodyController:
                 if self.wrench_filters is not None:
                     self.wrench_filters[k].reset(self._wrench[k])
             self.look_filter.initialized = False
-        self.queue.drop_past(now)
+        # (past actions are dropped when a chunk is submitted, in its callback: the cycle only
+        # reads the queue, whose segment search walks on from the last cycle's)
         out = self.output
         chain = self._native_targets
         if chain is not None and chain.ready():

@@ -9,7 +9,9 @@ Rules, for chunks of actions aᵢ due at tᵢ = stamp + i·dt:
 * an accepted chunk replaces every queued action due at or after its own first time t₀ (actions
   before t₀ stay: they are the path from the past into the new chunk);
 * actions in the past are dropped, except the newest one at or before ``now``, which is the start
-  of the segment being interpolated.
+  of the segment being interpolated, when a chunk is submitted (`drop_past`; the controller's
+  cycle does not drop: it only samples, and `segment` walks on from the last cycle's segment, so
+  a queue holds at most one chunk's actions and those kept before it).
 
 `sample(now)` finds the segment [tᵢ, tᵢ₊₁] that holds ``now`` and the fraction s in it, and writes
 the interpolated targets (see `interpolation`): positions linearly, rotations on SO(3) with the
