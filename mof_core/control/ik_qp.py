@@ -231,7 +231,7 @@ class WholeBodyIK:
                 if assembly == "c":
                     raise
                 self.assembly_note = str(exc)
-        self.forward(q0)
+        self.forward(q0)  # (the binding's check ran a forward pass of its own)
 
     def _bind_native(self) -> NativeQPAssembly:
         """The C assembly, bound to this solver's model, data, constants and buffers."""

@@ -405,7 +405,6 @@ static void exp3(const double *w, double *R) {
 }
 
 int mof_exp3(const double *w, double *R) { exp3(w, R); return 0; }
-int mof_log3(const double *R, double *w) { log3(R, w); return 0; }
 
 typedef struct {
     const double *ee_pose[2];              /* data.oMf[ee]: the measured tool frames */
@@ -532,7 +531,6 @@ _LIBRARY = native.LazyLibrary(
             "mof_log6": ([ctypes.c_void_p] * 3, ctypes.c_int),
             "mof_jlog6": ([ctypes.c_void_p] * 3, ctypes.c_int),
             "mof_exp3": ([ctypes.c_void_p] * 2, ctypes.c_int),
-            "mof_log3": ([ctypes.c_void_p] * 2, ctypes.c_int),
             "mof_targets_run": ([ctypes.c_void_p] * 5 + [ctypes.c_long, ctypes.c_double, ctypes.c_void_p], ctypes.c_int),
         },
     )
@@ -549,6 +547,14 @@ def unavailable_reason() -> str:
     return "" if library() is not None else _LIBRARY.error or "unknown"
 
 
+def _required_library(what: str) -> ctypes.CDLL:
+    """`library`, or RuntimeError naming ``what`` and why it cannot run here."""
+    lib = library()
+    if lib is None:
+        raise RuntimeError(f"the C {what} is not available: {unavailable_reason()}")
+    return lib
+
+
 def log6(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     """The C log₆ of (R, p) as (v, ω) (6,), for the tests (`pin.log6` is the reference)."""
     return _call("mof_log6", rotation, translation, 6)
@@ -560,9 +566,7 @@ def jlog6(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
 
 
 def _call(name: str, rotation: np.ndarray, translation: np.ndarray, size: int) -> np.ndarray:
-    lib = library()
-    if lib is None:
-        raise RuntimeError(f"the C QP assembly is not available: {unavailable_reason()}")
+    lib = _required_library("QP assembly")
     R = np.ascontiguousarray(rotation, dtype=np.float64)
     p = np.ascontiguousarray(translation, dtype=np.float64)
     if R.shape != (3, 3) or p.shape != (3,):
@@ -622,9 +626,7 @@ class NativeQPAssembly:
                                       ("outputs", outputs, OUTPUTS)):  # fmt: skip
             if set(given) != set(expected):
                 raise ValueError(f"{kind}: missing {sorted(set(expected) - set(given))}, unknown {sorted(set(given) - set(expected))}")
-        lib = library()
-        if lib is None:
-            raise RuntimeError(f"the C QP assembly is not available: {unavailable_reason()}")
+        lib = _required_library("QP assembly")
         self._assemble = lib.mof_ik_assemble
         self._finish = lib.mof_ik_finish
         if model.joints[1].idx_v != 0 or model.joints[1].nv != 6:
@@ -673,8 +675,7 @@ class NativeQPAssembly:
             "x": self.x, "u": self.velocity,
         }  # fmt: skip
         for name, array in written.items():
-            if array.dtype != np.float64 or not array.flags["C_CONTIGUOUS"]:
-                raise ValueError(f"the {name} buffer is not a contiguous float64 array")
+            _check_buffer(name, array, array.shape)
             setattr(P, name, _pointer(array))
         self._outputs = written  # the struct writes these: referenced as long as it lives
         self._problem = P
@@ -768,9 +769,7 @@ class NativeTargetChain:
         target_positions: np.ndarray,
         target_rotations: np.ndarray,
     ) -> None:
-        lib = library()
-        if lib is None:
-            raise RuntimeError(f"the C target chain is not available: {unavailable_reason()}")
+        lib = _required_library("target chain")
         self._run = lib.mof_targets_run
         self.filters, self.wrench_filters = list(filters), None if wrench_filters is None else list(wrench_filters)
         self._keep: list[object] = [data, self.filters, self.wrench_filters]
@@ -847,9 +846,7 @@ def exp3(rotation_vector: np.ndarray) -> np.ndarray:
     w = np.ascontiguousarray(rotation_vector, dtype=np.float64)
     if w.shape != (3,):
         raise ValueError(f"expected a rotation vector (3,), got {w.shape}")
-    lib = library()
-    if lib is None:
-        raise RuntimeError(f"the C cycle is not available: {unavailable_reason()}")
+    lib = _required_library("cycle")
     R = np.zeros((3, 3))
     lib.mof_exp3(w.ctypes.data, R.ctypes.data)
     return R

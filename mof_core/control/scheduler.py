@@ -99,6 +99,7 @@ class TargetQueue:
         self._cursor = 0
         self._pack()
         self.drop_past(now)
+        self.addresses()  # taken here, with the chunk (the cycle's sample only reads them)
 
     def _pack(self) -> None:
         """Rows [left p, right p, grippers, look-at] (N, VALUES) and their forward differences,
@@ -109,7 +110,6 @@ class TargetQueue:
         )
         self._deltas = np.zeros_like(self._values)
         self._deltas[:-1] = np.diff(self._values, axis=0)
-        self.addresses()  # taken here, with the chunk (the cycle's sample only reads them)
 
     def drop_past(self, now: float) -> None:
         """Drop actions before the newest one at or before ``now``."""
@@ -119,9 +119,6 @@ class TargetQueue:
         i = int(np.searchsorted(self.times, now, side="right")) - 1
         if i <= 0 or n == 0:
             return
-        # `addresses` taken from these very arrays move i rows on: the same memory (re-reading
-        # them through numpy cost ~19 µs of the cycle that drops an action, every 0.2 s)
-        shift = self._addresses if self._is_addressed() else None
         self.times = self.times[i:]
         self.positions = self.positions[i:]
         self.rotations = self.rotations[i:]
@@ -131,12 +128,6 @@ class TargetQueue:
         self._values = self._values[i:]
         self._deltas = self._deltas[i:]
         self._cursor = 0
-        if shift is not None and (omegas := shift[3]) is not None:
-            values, deltas, rotations = shift[:3]
-            self._addresses = (values + i * self._values.strides[0], deltas + i * self._deltas.strides[0],
-                               rotations + i * self.rotations.strides[0],
-                               omegas + i * self.omegas.strides[0] if self.omegas.shape[0] else None)  # fmt: skip
-            self._addresses_of = (self._values, self._deltas, self.rotations, self.omegas)
 
     def segment(self, now: float) -> tuple[int, float]:
         """(i, s): ``now`` lies at fraction s ∈ [0, 1] of segment [tᵢ, tᵢ₊₁] (clamped at the ends)."""
@@ -179,8 +170,8 @@ class TargetQueue:
         the linear rows and their differences (N, VALUES), the rotations (N, 2, 3, 3) and the
         segments' rotation vectors (N − 1, 2, 3; None for a single action), all C-contiguous
         float64 (they are: concatenations and row slices of them). Taken again whenever one of
-        the arrays is another object than when they were taken (a submit replaces them; a drop
-        moves them on by the rows it drops)."""
+        the arrays is another object than when they were taken (a submit or a drop replaces
+        them; `submit` takes them, after its drop, so that the cycle only reads them)."""
         if not self._is_addressed():
             arrays = (self._values, self._deltas, self.rotations, self.omegas)
             for a in arrays:

@@ -380,7 +380,7 @@ def test_the_chains_sample_equals_the_schedulers() -> None:
             single += len(queue) == 1
             queue.sample(now, reference_values, reference_rotations)
             chain.run_sampled(queue, now, values)
-            omegas = queue.omegas.ctypes.data if len(queue) > 1 else None  # (a drop moved them on)
+            omegas = queue.omegas.ctypes.data if len(queue) > 1 else None  # (taken again after a drop)
             assert queue.addresses() == (queue._values.ctypes.data, queue._deltas.ctypes.data,
                                          queue.rotations.ctypes.data, omegas)  # fmt: skip
             np.testing.assert_allclose(values, reference_values, rtol=0, atol=1e-15, equal_nan=True)
